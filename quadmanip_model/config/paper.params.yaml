@@ -1,0 +1,71 @@
+# quadmanip: the one parameter file (ROS 2 `ros__parameters` form). Every node loads it with
+# `--ros-args --params-file`, and the in-process engine loads the same file.
+#
+# Values marked [Table SP] are the paper's Table "System Parameters", [Table CP] its Table
+# "Controller parameters", [text] the paper's text. Values marked [chosen] are left open by the
+# paper; each is explained, with evidence, in docs/deviations.md. SI units throughout (REP-103).
+/**:
+  ros__parameters:
+    robot:
+      gravity: 9.81                 # [m/s^2] [chosen] standard gravity, world -z
+      base:
+        mass: 1.0                   # m [kg] [Table SP]
+        inertia: [13.2e-3, 12.5e-3, 23.5e-3]   # Ix, Iy, Iz [kg m^2] about the base CoM, body axes [Table SP]
+      rotors:
+        arm_length: 0.223           # d [m] [Table SP]
+        inertia: 33.2e-6            # Ir [kg m^2] rotor inertia about its spin axis [Table SP]
+        k_thrust: [1.6e-5, 1.2e-5, 1.7e-5, 1.5e-5]   # KF1..KF4 [N s^2/rad^2] [Table SP]
+        k_drag: [3.9e-7, 2.8e-7, 4.4e-7, 3.1e-7]     # KM1..KM4 [N m s^2/rad^2] [Table SP]
+        # rotor j position in the body frame: [chosen] the "+" layout implied by eq:N rows 5-6:
+        # rotor 1 at +x, 2 at -y, 3 at -x, 4 at +y (all at distance d, in the plane z_b = 0)
+        position_x: [0.223, 0.0, -0.223, 0.0]       # [m]
+        position_y: [0.0, -0.223, 0.0, 0.223]       # [m]
+        # spin direction about +z_b (+1 counter-clockwise seen from above) [chosen] from the signs of
+        # eq:N row 4 (gamma_1, -gamma_2, gamma_3, -gamma_4): the drag reaction is -spin * KM * Omega^2
+        spin: [-1.0, 1.0, -1.0, 1.0]
+        thrust_max: 6.0             # [N] per rotor [text]
+        thrust_min: 0.0             # [N] rotors cannot push [chosen]
+      arm:
+        # lengths [Table SP]: L0 from the base CoM down to joint 1, L1 joint 1 -> joint 2,
+        # L2 joint 2 -> end-effector frame. Arm hangs along -z_b at theta1 = theta2 = 0 [chosen].
+        link_lengths: [30.0e-3, 70.0e-3, 85.0e-3]   # L0, L1, L2 [m]
+        link_masses: [30.0e-3, 55.0e-3, 112.0e-3]   # m0 (fixed mount), m1, m2 (incl. gripper) [kg] [Table SP]
+        # link inertia: [chosen] each link a thin uniform rod along its length with CoM at mid-length;
+        # the radius sets the small inertia about the rod axis
+        link_radius: 0.01           # [m] [chosen]
+        torque_max: [0.7, 0.4]      # servo torque limits of joints 1, 2 [N m] [text]
+    environment:
+      # contact model eq:Tl: F_e = S_c chi_e + D_c dchi_e  [Table CP]
+      kind: "linear"                # "linear" (eq:Tl, everywhere) | "surface" (unilateral) | "none"
+      stiffness: [0.1, 0.1, 0.1, 0.1, 0.1, 0.1]     # S_c diagonal [N/m x3, N m/rad x3]
+      damping: [0.01, 0.01, 0.01, 0.01, 0.01, 0.01] # D_c diagonal [N s/m x3, N m s/rad x3]
+    wind:
+      enabled: true
+      effective_area_1: 0.16        # A_e1 [m^2] [Table CP]
+      effective_area_2: 0.032       # A_e2 [m^2] [Table CP]
+      reference_altitude: 1.0       # z0 [m] [Table CP]
+      reference_speed: 3.0          # V_wz0 [m/s] [Table CP]
+      direction: 0.7853981633974483 # psi_w [rad] [chosen] 45 deg: both world axes see wind
+    sensors:
+      noise_mean: 1.0e-3            # [m or rad] [text]
+      noise_std: 5.0e-3             # [m or rad] [text]
+      rate: 1000.0                  # [Hz] [text]
+    control:
+      rate: 1000.0                  # [Hz] [text]
+      dob:
+        # zeta = [x, y, z, psi, theta1, theta2]; sigma = [theta, phi]
+        zeta_nominal_inertia: [0.02, 0.02, 2.0, 0.05, 0.01, 0.01]   # M_n_zeta [Table CP]
+        sigma_nominal_inertia: [0.05, 0.05]                         # M_n_sigma [Table CP]
+        velocity_filter_bandwidth: 100.0                            # g_v [rad/s] [Table CP], all axes
+        zeta_bandwidth: [800.0, 800.0, 40.0, 60.0, 60.0, 60.0]      # g_i [rad/s] [chosen] see deviations
+        sigma_bandwidth: [15.0, 15.0]                               # g_sigma [rad/s] [chosen]
+      attitude:
+        kp: [20.0, 20.0]            # K_p_sigma [Table CP] "K_p / K_d = 20 I2" -- reading in deviations
+        kd: [20.0, 20.0]            # K_d_sigma
+      impedance:
+        stiffness: [20.0, 20.0, 30.0, 50.0, 100.0, 500.0]           # S_c,d [Table CP]
+        damping: [15.0, 15.0, 25.0, 100.0, 100.0, 100.0]            # D_c,d [Table CP]
+        jacobian_damping_threshold: 1.0e-3   # [chosen] sigma_min of J_zeta below which a damped inverse is used
+    estimation:
+      min_forgetting_factor: 0.8    # eta_h^min [Table CP]
+      forgetting_gain: 5.0          # gamma_g [Table CP]
