@@ -8,7 +8,9 @@
   <license>Apache-2.0</license>
 
   <exec_depend>quadmanip_model</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
   <exec_depend>quadmanip_msgs</exec_depend>
+  <exec_depend>quadmanip_ros</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>

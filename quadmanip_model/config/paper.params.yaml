@@ -69,3 +69,17 @@
     estimation:
       min_forgetting_factor: 0.8    # eta_h^min [Table CP]
       forgetting_gain: 5.0          # gamma_g [Table CP]
+      # The estimator's own settings, all [chosen] (evidence: docs/deviations.md "Estimation").
+      forgetting_mode: "rate"       # "rate": eq:SPRLS_R literal, eta in 1/s | "factor": eta per forgetting_period
+      forgetting_period: 1.0e-3     # [s] T_eta of mode "factor" (1 ms: the classic per-sample factor)
+      information_floor: 1.0e-6     # eps: forgetting pulls R^-1 towards eps I (no wind-up, R <= 1/eps)
+      initial_information: 1.0e-2   # R^-1(t0) = this * I (weight of the prior h0)
+      inertial_parameters: "none"   # rigid-body block h_i: "none" (known, nominal) | "gravity" | "all"
+      estimate_wind: true           # estimate h_w (else held at zero)
+      target: "applied"             # regression target: "applied" tau = B u | "dob" tau_dis_hat + M_n ddq
+      regression_filter: "svf"      # "svf": W = g^3/(s+g)^3 on both sides | "naive": raw q, 1st-order g_v
+      svf_bandwidth: 5.0            # [rad/s] g of W, applied to q, tau and chi_e (regression)
+      svf_order: 3.0                # order of W (integer, 3..6)
+      output_bandwidth: 10.0        # [rad/s] lag-compensated SVF on chi_e for F_e_hat = Y_e h_l
+      naive_velocity_bandwidth: 100.0  # [rad/s] g_v of the "naive" baseline [Table CP]
+      warmup_time: 2.0              # [s] no FTRLS update during the SVF start transient

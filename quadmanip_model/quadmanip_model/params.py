@@ -34,7 +34,7 @@ __all__ = [
     'ParameterError', 'default_params_path', 'load_param_tree', 'flatten', 'unflatten',
     'BaseParams', 'RotorParams', 'ArmParams', 'RobotParams', 'SurfaceParams',
     'EnvironmentParams', 'WindParams', 'SensorParams', 'DobParams', 'AttitudeParams',
-    'ImpedanceParams', 'ControlParams', 'EstimationParams', 'Params',
+    'ImpedanceParams', 'ControlParams', 'EstimationParams', 'Params', 'LeafSchema', 'schema',
 ]
 
 PACKAGE_NAME = 'quadmanip_model'
@@ -650,14 +650,56 @@ class ControlParams(_Section):
 
 @dataclass(frozen=True, eq=False)
 class EstimationParams(_Section):
-    """``estimation`` (FTRLS): eta_h^min in (0, 1], gamma_g >= 0."""
+    """``estimation`` (FTRLS, eq:SPRLS_hd .. eq:SPRLS_thl): eta_h^min in (0, 1], gamma_g >= 0 (Table CP),
+    and the estimator's own settings, all [chosen] (docs/deviations.md, "Estimation"):
+
+    - ``forgetting_mode``: 'rate' (eq:SPRLS_R literally, eta in 1/s) | 'factor' (eta per ``forgetting_period``);
+    - ``information_floor`` eps: forgetting pulls R^-1 towards eps I; ``initial_information``: R^-1(t0) = this I;
+    - ``inertial_parameters``: rigid-body block h_i 'none' (nominal, known) | 'gravity' | 'all';
+    - ``estimate_wind``; ``target``: 'applied' (tau = B u) | 'dob' (tau_dis_hat + M_n ddq);
+    - ``regression_filter``: 'svf' (W = g^n/(s+g)^n on both sides) | 'naive' (raw q, first-order g_v);
+      ``svf_bandwidth`` g [rad/s], ``svf_order`` n (3..6), ``output_bandwidth`` [rad/s] of the F_e_hat
+      filter, ``naive_velocity_bandwidth`` [rad/s], ``warmup_time`` [s] without updates.
+    """
 
     min_forgetting_factor: float
     forgetting_gain: float
+    forgetting_mode: str = 'rate'
+    forgetting_period: float = 1.0e-3
+    information_floor: float = 1.0e-6
+    initial_information: float = 1.0e-2
+    inertial_parameters: str = 'none'
+    estimate_wind: bool = True
+    target: str = 'applied'
+    regression_filter: str = 'svf'
+    svf_bandwidth: float = 5.0
+    svf_order: float = 3.0
+    output_bandwidth: float = 10.0
+    naive_velocity_bandwidth: float = 100.0
+    warmup_time: float = 2.0
 
     _PREFIX: ClassVar[str] = 'estimation'
-    _SPECS: ClassVar[tuple] = (_Spec('min_forgetting_factor', lo=0.0, lo_open=True, hi=1.0),
-                               _Spec('forgetting_gain', **_NONNEG))
+    _SPECS: ClassVar[tuple] = (
+        _Spec('min_forgetting_factor', lo=0.0, lo_open=True, hi=1.0),
+        _Spec('forgetting_gain', **_NONNEG),
+        _Spec('forgetting_mode', 'str', choices=('rate', 'factor'), default='rate', required=False),
+        _Spec('forgetting_period', default=1.0e-3, required=False, **_POS),
+        _Spec('information_floor', default=1.0e-6, required=False, **_NONNEG),
+        _Spec('initial_information', default=1.0e-2, required=False, **_POS),
+        _Spec('inertial_parameters', 'str', choices=('none', 'gravity', 'all'), default='none', required=False),
+        _Spec('estimate_wind', 'bool', default=True, required=False),
+        _Spec('target', 'str', choices=('applied', 'dob'), default='applied', required=False),
+        _Spec('regression_filter', 'str', choices=('svf', 'naive'), default='svf', required=False),
+        _Spec('svf_bandwidth', default=5.0, required=False, **_POS),
+        _Spec('svf_order', default=3.0, required=False, lo=3.0, hi=6.0),
+        _Spec('output_bandwidth', default=10.0, required=False, **_POS),
+        _Spec('naive_velocity_bandwidth', default=100.0, required=False, **_POS),
+        _Spec('warmup_time', default=2.0, required=False, **_NONNEG),
+    )
+
+    def _validate(self) -> None:
+        if self.svf_order != int(self.svf_order):
+            raise _fail('estimation.svf_order', self.svf_order, 'must be an integer from 3 to 6')
 
 
 # --------------------------------------------------------------------------------------------
@@ -719,3 +761,33 @@ class Params(_Section):
                 raise _fail(key, value, 'unknown key (not in the parameter tree)')
             flat[key] = value
         return Params.from_tree(unflatten(flat))
+
+
+# --------------------------------------------------------------------------------------------
+# Schema, for adapters (ROS parameter descriptors)
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class LeafSchema:
+    """One leaf of the parameter tree: dotted key, kind ('float' | 'vector' | 'bool' | 'str'),
+    allowed vector lengths, bounds, and a human-readable 'allowed' sentence."""
+
+    key: str
+    kind: str
+    lengths: Optional[Sequence[int]]
+    lo: Optional[float]
+    hi: Optional[float]
+    allowed: str
+    required: bool
+
+
+def schema(section: type = None) -> list:
+    """Every leaf of the schema (depth first), as :class:`LeafSchema` rows."""
+    cls = Params if section is None else section
+    rows = []
+    for spec in cls._SPECS:
+        key = f'{cls._PREFIX}.{spec.name}' if cls._PREFIX else spec.name
+        rows.append(LeafSchema(key, spec.kind, spec.length, spec.lo, spec.hi, spec.allowed(), spec.required))
+    for _name, (sub_cls, _optional) in cls._SUBS.items():
+        rows.extend(schema(sub_cls))
+    return rows

@@ -1,0 +1,285 @@
+"""ContactEstimator: measured q + DOb outputs -> filtered states -> regressor -> FTRLS -> F_e_hat.
+
+One call of :meth:`ContactEstimator.step` per control tick (dt = 1 ms), after the DOb of the same
+tick (docs/architecture section 2, step 4). No rclpy, no clock, no random numbers.
+
+Regression target (decision, docs/deviations.md "Estimation")
+--------------------------------------------------------------
+The target of eq:reg_tot is the *applied* generalized force tau = B u of the DOb command
+(``target="applied"``, default): eq:dyn_gen says M ddq + C dq + G + tau_w + tau_l = tau exactly, with
+no observer dynamics in between. The alternative tau_dis_hat + M_n ddq (``target="dob"``) equals tau
+only after the DOb's own low-pass Q(s) (per-axis bandwidths 15..800 rad/s that would all have to be
+mirrored on the regressor), and it adds the DOb's velocity-filter noise (g_v = 100 rad/s). Both are
+selectable; with "dob" the same state-variable filter is applied to tau_dis_hat and M_n a_bar is added.
+
+State estimation (``regression_filter``)
+----------------------------------------
+- ``"svf"`` (default): a 3rd-order state-variable filter W = g^3/(s+g)^3 (g = ``svf_bandwidth``) is
+  applied to q and to the target; the regressor is evaluated on its states (x_bar, v_bar = s x_bar,
+  a_bar = s^2 x_bar), so W[tau] = Y(x_bar, v_bar, a_bar, chi_e(x_bar), dchi_e(x_bar, v_bar)) h holds
+  up to the commutator of W with the slow nonlinearities: the filter lag cancels, nothing is
+  differentiated numerically, and the noise reaching Y is that of a g-bandwidth filter.
+- ``"naive"``: q raw, dq and ddq from first-order filters (g_v, the paper's velocity filter), tau raw
+  -- the straightforward reading of the paper, kept as a baseline.
+
+Output (eq:SPRLS_thl): F_e_hat = Y_e(chi_hat, dchi_hat) h_l_hat, with chi_hat, dchi_hat from a second
+SVF on chi_e(q_meas) (``output_bandwidth``), lag-compensated (exact for a quadratic chi_e(t)). Its
+noise reaches F_e_hat through S_c and D_c only.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Optional
+
+import numpy as np
+
+from quadmanip_model.kinematics import Kinematics
+from quadmanip_model.regressor import Regressor
+
+from .ftrls import FTRLS
+from .state_filter import FirstOrderChain, StateVariableFilter
+
+try:
+    from quadmanip_model.params import ParameterError
+except Exception:  # pragma: no cover
+    ParameterError = ValueError  # type: ignore[misc,assignment]
+
+__all__ = ['ContactEstimator', 'EstimatorConfig', 'NQ']
+
+NQ = 8
+
+# name: (default, kind, check) -- every key lives under `estimation.` in the parameter file
+_DEFAULTS: dict[str, tuple[Any, str]] = {
+    'regression_filter': ('svf', 'str'),
+    'svf_bandwidth': (5.0, 'pos'),
+    'svf_order': (3, 'int'),
+    'output_bandwidth': (10.0, 'pos'),
+    'naive_velocity_bandwidth': (100.0, 'pos'),
+    'target': ('applied', 'str'),
+    'forgetting_mode': ('rate', 'str'),
+    'forgetting_period': (1.0e-3, 'pos'),
+    'information_floor': (1.0e-6, 'nonneg'),
+    'initial_information': (1.0e-2, 'pos'),
+    'inertial_parameters': ('none', 'str'),
+    'estimate_wind': (True, 'bool'),
+    'warmup_time': (2.0, 'nonneg'),
+}
+_CHOICES = {'regression_filter': ('svf', 'naive'), 'target': ('applied', 'dob'),
+            'inertial_parameters': ('all', 'gravity', 'none'),
+            'forgetting_mode': ('factor', 'rate')}
+
+
+class EstimatorConfig:
+    """The estimator's settings, read from ``params.estimation`` (schema fields) or, for keys the
+    model's schema does not know yet, from ``params.extras['estimation.<key>']``; else the default."""
+
+    def __init__(self, params: Any, **overrides: Any) -> None:
+        est = getattr(params, 'estimation', None)
+        extras = getattr(params, 'extras', {}) or {}
+        self.eta_min = float(getattr(est, 'min_forgetting_factor', 0.8))
+        self.gamma_g = float(getattr(est, 'forgetting_gain', 5.0))
+        for name, (default, kind) in _DEFAULTS.items():
+            key = f'estimation.{name}'
+            if name in overrides:
+                raw = overrides.pop(name)
+            elif est is not None and hasattr(est, name):
+                raw = getattr(est, name)
+            else:
+                raw = extras.get(key, default)
+            setattr(self, name, self._check(key, raw, kind, name))
+        if overrides:
+            raise ParameterError(f'estimation: unknown override(s) {sorted(overrides)}')
+
+    @staticmethod
+    def _check(key: str, raw: Any, kind: str, name: str) -> Any:
+        if kind == 'str':
+            if raw not in _CHOICES[name]:
+                raise ParameterError(f'parameter {key!r} = {raw!r}: must be one of {_CHOICES[name]}')
+            return raw
+        if kind == 'bool':
+            if not isinstance(raw, (bool, np.bool_)):
+                raise ParameterError(f'parameter {key!r} = {raw!r}: must be true or false')
+            return bool(raw)
+        if isinstance(raw, bool) or not isinstance(raw, (int, float, np.integer, np.floating)):
+            raise ParameterError(f'parameter {key!r} = {raw!r}: must be a number')
+        v = float(raw)
+        if not math.isfinite(v):
+            raise ParameterError(f'parameter {key!r} = {raw!r}: must be finite')
+        if kind == 'int':
+            if v != int(v) or not 1 <= v <= 6:
+                raise ParameterError(f'parameter {key!r} = {raw!r}: must be an integer in 1..6')
+            return int(v)
+        if kind == 'pos' and not v > 0.0:
+            raise ParameterError(f'parameter {key!r} = {raw!r}: must be > 0')
+        if kind == 'nonneg' and not v >= 0.0:
+            raise ParameterError(f'parameter {key!r} = {raw!r}: must be >= 0')
+        return v
+
+
+class ContactEstimator:
+    """FTRLS contact-wrench estimator (eq:reg_tot .. eq:SPRLS_thl) for the full system.
+
+    Outputs after each :meth:`step` (preallocated arrays, overwritten every tick -- copy to keep):
+    ``F_e_hat`` (6) [N, N m], ``stiffness`` (6), ``damping`` (6), ``wind`` (4) [N/m^2], ``h`` (n_h),
+    ``chi_hat``, ``dchi_hat`` (6) (the states F_e_hat is evaluated at); scalars
+    ``forgetting_factor``, ``residual_norm``, ``accepted`` (last FTRLS update), ``skipped``.
+    """
+
+    def __init__(self, params: Any, regressor: Optional[Regressor] = None,
+                 kinematics: Optional[Kinematics] = None, dt: Optional[float] = None,
+                 h0: Optional[np.ndarray] = None, **overrides: Any) -> None:
+        self.cfg = cfg = EstimatorConfig(params, **overrides)
+        self.dt = float(dt if dt is not None else getattr(params.control, 'dt', 1e-3))
+        self.regressor = regressor if regressor is not None else Regressor(params.robot)
+        self.kinematics = kinematics if kinematics is not None else Kinematics(params.robot)
+        reg = self.regressor
+        self.n_h = reg.n_h
+        self.sl_i, self.sl_l, self.sl_w = reg.sl_i, reg.sl_l, reg.sl_w
+
+        # initial estimate: nominal rigid-body parameters, no contact, no wind
+        if h0 is None:
+            h0 = np.zeros(self.n_h)
+            h0[self.sl_i] = reg.h_i(params.robot)
+        mask = np.ones(self.n_h, dtype=bool)
+        names_i = reg.column_names[self.sl_i]
+        if cfg.inertial_parameters == 'none':
+            mask[self.sl_i] = False
+        elif cfg.inertial_parameters == 'gravity':
+            # mass and first moments (the columns gravity acts on): absorb a thrust/mass scale error
+            mask[self.sl_i] = [n.split('.')[1].startswith(('m_', 'mc')) or n.split('.')[1] == 'm'
+                               for n in names_i]
+        mask[self.sl_w] = cfg.estimate_wind
+        self.ftrls = FTRLS(self.n_h, cfg.eta_min, cfg.gamma_g, self.dt, cfg.initial_information, h0,
+                           mask=mask, mode=cfg.forgetting_mode, forgetting_period=cfg.forgetting_period,
+                           floor=cfg.information_floor)
+
+        self._Mn = np.zeros(NQ)
+        if cfg.target == 'dob':
+            dob = params.control.dob
+            self._Mn[[0, 1, 2, 3, 6, 7]] = dob.zeta_nominal_inertia
+            self._Mn[[4, 5]] = dob.sigma_nominal_inertia
+
+        # One SVF bank (exact ZOH, one einsum per tick) carries every filtered signal:
+        #   [0:8] q, [8:16] target, [16:22] chi_e(q)  at svf_bandwidth   (regression, eq:reg_tot)
+        #   [22:28] chi_e(q)                          at output_bandwidth (F_e_hat, eq:SPRLS_thl)
+        # Filtering chi_e(q) itself (not J dq) gives s W chi_e = W dchi_e exactly (linear filter).
+        if cfg.regression_filter == 'svf' and cfg.svf_order < 3:
+            raise ParameterError(f"parameter 'estimation.svf_order' = {cfg.svf_order}: "
+                                 'must be >= 3 (the regressor needs a_bar = s^2 W q)')
+        order = cfg.svf_order if cfg.regression_filter == 'svf' else 3
+        bw = np.empty(28)
+        bw[:22] = cfg.svf_bandwidth
+        bw[22:] = cfg.output_bandwidth
+        self._svf = StateVariableFilter(bw, self.dt, 28, order)
+        self._naive = FirstOrderChain(cfg.naive_velocity_bandwidth, self.dt, NQ) \
+            if cfg.regression_filter == 'naive' else None
+
+        self._u = np.empty(28)              # inputs of the SVF bank
+        self._chi_m = np.zeros(6)           # chi_e(q_meas), Euler angles unwrapped (continuous)
+        self._chi_init = False
+        self._Y = np.empty((NQ, self.n_h))
+        self._tau_f = np.empty(NQ)
+        self.F_e_hat = np.zeros(6)
+        self.chi_hat = np.zeros(6)
+        self.dchi_hat = np.zeros(6)
+        self.stiffness = self.ftrls.h[self.sl_l][:6]   # views into h
+        self.damping = self.ftrls.h[self.sl_l][6:]
+        self.wind = self.ftrls.h[self.sl_w]
+        self.accepted = False
+        self.ticks = 0
+
+    # ---------------------------------------------------------------- read-only views
+    @property
+    def h(self) -> np.ndarray:
+        return self.ftrls.h
+
+    @property
+    def forgetting_factor(self) -> float:
+        return self.ftrls.forgetting_factor
+
+    @property
+    def residual_norm(self) -> float:
+        return self.ftrls.residual_norm
+
+    @property
+    def skipped(self) -> int:
+        return self.ftrls.skipped
+
+    # ---------------------------------------------------------------- the tick
+    def step(self, q_meas: np.ndarray, tau: np.ndarray, tau_dis_hat: Optional[np.ndarray] = None) -> np.ndarray:
+        """One tick: q_meas (8) [m, rad], tau (8) applied generalized force B u [N, N m],
+        tau_dis_hat (8) the DOb's disturbance estimate (needed for target "dob" only).
+        Returns F_e_hat (6) (the preallocated array)."""
+        cfg = self.cfg
+        if not (np.all(np.isfinite(q_meas)) and np.all(np.isfinite(tau))):
+            # the filters would be poisoned for ever: hold everything, count as a skipped update
+            self.ftrls.skipped += 1
+            self.ftrls.last_skip_reason = 'non-finite measurement'
+            self.accepted = False
+            return self.F_e_hat
+        kin, reg = self.kinematics, self.regressor
+        if cfg.target == 'applied':
+            tgt = tau
+        else:
+            if tau_dis_hat is None or not np.all(np.isfinite(tau_dis_hat)):
+                self.ftrls.skipped += 1
+                self.ftrls.last_skip_reason = 'tau_dis_hat missing or non-finite'
+                self.accepted = False
+                return self.F_e_hat
+            tgt = tau_dis_hat
+
+        # --- measured task-space pose, Euler angles unwrapped so the filters see no 2 pi jumps
+        chi_w = kin.end_effector(q_meas)
+        cm = self._chi_m
+        if self._chi_init:
+            d = chi_w[3:6] - cm[3:6]
+            d += math.pi
+            np.mod(d, 2.0 * math.pi, out=d)
+            d -= math.pi
+            cm[0:3] = chi_w[0:3]
+            cm[3:6] += d
+        else:
+            cm[:] = chi_w
+            self._chi_init = True
+
+        # --- one step of the SVF bank
+        u = self._u
+        u[0:8] = q_meas
+        u[8:16] = tgt
+        u[16:22] = cm
+        u[22:28] = cm
+        x = self._svf.step(u)
+
+        # --- regression (eq:reg_tot on W-filtered signals, or the naive baseline)
+        if self._naive is None:
+            qb, vb, ab = x[0, 0:8], x[1, 0:8], x[2, 0:8]
+            chi, dchi = x[0, 16:22], x[1, 16:22]
+            np.copyto(self._tau_f, x[0, 8:16])
+        else:
+            self._naive.step(q_meas)
+            qb, vb, ab = q_meas, self._naive.dq, self._naive.ddq
+            chi, dchi = cm, kin.ee_rate(q_meas, vb)
+            np.copyto(self._tau_f, tgt)
+        if cfg.target == 'dob':
+            self._tau_f += self._Mn * ab
+        if self.ticks * self.dt >= cfg.warmup_time:
+            # after the SVF's start transient (its initial state assumes constant signals before
+            # t = 0, which the dynamics do not satisfy), so that it never enters the estimate
+            Y = reg.Y(qb, vb, ab, chi, dchi, out=self._Y)
+            self.accepted = self.ftrls.update(Y, self._tau_f)
+        else:
+            self.accepted = False
+
+        # --- output states: lag-compensated SVF on chi_e (+ the dt/2 delay of the exact ZOH)
+        self._svf.compensated(self.chi_hat, self.dchi_hat, slice(22, 28))
+        self.chi_hat += (0.5 * self.dt) * self.dchi_hat
+        # eq:SPRLS_thl: F_e_hat = Y_e h_l = S_hat chi + D_hat dchi (Y_e = [diag chi, diag dchi])
+        np.multiply(self.stiffness, self.chi_hat, out=self.F_e_hat)
+        self.F_e_hat += self.damping * self.dchi_hat
+        self.ticks += 1
+        return self.F_e_hat
+
+    def tau_l_hat(self, q: np.ndarray) -> np.ndarray:
+        """eq:SPRLS_thl, first line: tau_l_hat = Y_l h_l_hat = J_chi(q)^T F_e_hat (8,)."""
+        return self.kinematics.task_jacobian(q).T @ self.F_e_hat

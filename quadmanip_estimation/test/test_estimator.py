@@ -1,0 +1,170 @@
+"""ContactEstimator on data generated from the model (quadmanip_model): tau = M ddq + C dq + G + tau_l
++ tau_w along a smooth helix-like trajectory (test/synthetic.py), with a known h."""
+
+from __future__ import annotations
+
+import importlib.util
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip('quadmanip_model.regressor')
+
+from quadmanip_model.kinematics import Kinematics  # noqa: E402
+from quadmanip_model.params import ParameterError, Params  # noqa: E402
+from quadmanip_model.regressor import Regressor  # noqa: E402
+
+from quadmanip_estimation.estimator import ContactEstimator  # noqa: E402
+
+
+def _load_synthetic():
+    # pytest.ini uses --import-mode=importlib: test/ is not on sys.path, load the helper by path
+    name = 'quadmanip_estimation_test_synthetic'
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, pathlib.Path(__file__).with_name('synthetic.py'))
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+    return sys.modules[name]
+
+
+generate = _load_synthetic().generate
+
+PAPER_BOUNDS = np.array([0.03, 0.03, 0.005, 0.0015, 0.007, 0.007])   # x y z psi theta phi, after 3 s
+
+
+@pytest.fixture(scope='module')
+def model():
+    p = Params.load()
+    return p, Regressor(p.robot), Kinematics(p.robot)
+
+
+def _data(model, S, D, T):
+    p, reg, kin = model
+    h = reg.h_true(None, S, D, p.wind.coefficients)
+    return h, list(generate(reg, kin, lambda t: h, T))
+
+
+@pytest.fixture(scope='module')
+def wind_only(model):
+    return _data(model, np.zeros(6), np.zeros(6), 15.0)
+
+
+@pytest.fixture(scope='module')
+def contact(model):
+    return _data(model, np.full(6, 0.1), np.full(6, 0.01), 20.0)
+
+
+def _run(model, data, noise_seed=None, **overrides):
+    p, reg, kin = model
+    est = ContactEstimator(p, regressor=reg, kinematics=kin, **overrides)
+    rng = None if noise_seed is None else np.random.default_rng(noise_seed)
+    F, E = [], []
+    for s in data:
+        q = s.q if rng is None else s.q + rng.normal(p.sensors.noise_mean, p.sensors.noise_std, 8)
+        Fh = est.step(q, s.tau)
+        F.append(Fh.copy())
+        E.append(Fh - s.F_e)
+    return est, np.abs(np.array(F)), np.abs(np.array(E))
+
+
+@pytest.mark.parametrize('inertial, torque_tol', [('none', 2e-3), ('all', 2e-2)])
+def test_wind_is_not_mistaken_for_contact(model, wind_only, inertial, torque_tol, capsys):
+    """No contact (S_c = D_c = 0), wind on, no noise: F_e_hat -> 0 and the wind parameters -> truth.
+    Estimating the 24 rigid-body parameters too ('all') leaves larger tilt-torque errors at 10..15 s
+    (slow identification of 40 parameters with a 1 s memory)."""
+    p, reg, _ = model
+    h, data = wind_only
+    est, F, _ = _run(model, data, inertial_parameters=inertial)
+    late = F[10000:].max(axis=0)
+    with capsys.disabled():
+        print(f'\n[{inertial}] max |F_e_hat| over 10..15 s, wind only: {np.array2string(late, precision=5)}'
+              f'; wind {np.array2string(est.wind, precision=4)} (true {np.array2string(h[reg.sl_w], precision=4)})')
+    assert np.all(late[:3] < 5e-3) and np.all(late[3:] < torque_tol)
+    assert np.allclose(est.wind, h[reg.sl_w], rtol=0.05, atol=2e-3)
+    assert est.skipped == 0
+
+
+def test_without_wind_columns_the_wind_appears_as_contact(model, wind_only):
+    """The counter-check: if the wind is not in the regression, it is mistaken for contact."""
+    _, data = wind_only
+    _, F, _ = _run(model, data, estimate_wind=False)
+    assert F[10000:, :2].max() > 0.02
+
+
+def test_contact_parameters_identified_without_noise(model, contact):
+    p, reg, _ = model
+    h, data = contact
+    est, _, E = _run(model, data)
+    hl = est.h[reg.sl_l]
+    assert np.allclose(hl[:6], 0.1, rtol=0.02)
+    assert np.allclose(hl[6:], 0.01, rtol=0.2)       # damping: weakly excited (dchi_e ~ 0.1)
+    assert np.all(E[15000:].max(axis=0) < 0.1 * PAPER_BOUNDS)
+
+
+def test_noisy_measurements_against_the_paper_bounds(model, contact, capsys):
+    """q + N(1e-3, 5e-3): max |F_e_hat - F_e| after 8 s. x, y, tilt, yaw meet the paper's bounds on
+    this trajectory; z does not (about 1.6x, damping D_z poorly excited in a 1 s memory), see
+    docs/deviations.md."""
+    _, data = contact
+    est, _, E = _run(model, data, noise_seed=0)
+    after3 = E[3000:].max(axis=0)
+    after8 = E[8000:].max(axis=0)
+    with capsys.disabled():
+        print(f'\nnoisy q: max |F_e error| after 3 s {np.array2string(after3, precision=4)}, '
+              f'after 8 s {np.array2string(after8, precision=4)}; paper {PAPER_BOUNDS}')
+    assert np.all(after8[[0, 1, 3, 4, 5]] < PAPER_BOUNDS[[0, 1, 3, 4, 5]])
+    assert after8[2] < 3 * PAPER_BOUNDS[2]
+    assert est.skipped == 0
+
+
+def test_naive_differentiation_fails_under_noise(model, contact):
+    """Baseline: q raw, first-order velocity filter at g_v = 100 rad/s, tau raw -> unusable."""
+    _, data = contact
+    _, _, E = _run(model, data[:8000], noise_seed=0, regression_filter='naive')
+    assert E[5000:].max() > 10 * PAPER_BOUNDS.max()
+
+
+def test_dob_target_equals_applied_target_for_an_ideal_dob(model, contact):
+    """target "dob": W[tau_dis_hat] + M_n a_bar equals W[tau] when tau_dis_hat = tau - M_n ddq."""
+    p, reg, kin = model
+    _, data = contact
+    a = ContactEstimator(p, regressor=reg, kinematics=kin)
+    b = ContactEstimator(p, regressor=reg, kinematics=kin, target='dob')
+    Mn = np.zeros(8)
+    Mn[[0, 1, 2, 3, 6, 7]] = p.control.dob.zeta_nominal_inertia
+    Mn[[4, 5]] = p.control.dob.sigma_nominal_inertia
+    for s in data[:4000]:
+        Fa = a.step(s.q, s.tau)
+        Fb = b.step(s.q, s.tau, s.tau - Mn * s.ddq)
+    assert np.allclose(Fa, Fb, atol=2e-3)
+
+
+def test_non_finite_measurement_is_skipped_and_recovers(model, contact):
+    p, reg, kin = model
+    _, data = contact
+    est = ContactEstimator(p, regressor=reg, kinematics=kin)
+    for s in data[:3000]:
+        est.step(s.q, s.tau)
+    h_before = est.h.copy()
+    q_bad = data[3000].q.copy()
+    q_bad[4] = np.nan
+    est.step(q_bad, data[3000].tau)
+    est.step(data[3001].q, np.full(8, np.inf))
+    assert est.skipped == 2 and not est.accepted
+    assert np.array_equal(est.h, h_before)
+    for s in data[3002:6000]:
+        est.step(s.q, s.tau)
+    assert est.accepted and np.all(np.isfinite(est.F_e_hat)) and est.skipped == 2
+
+
+def test_bad_settings_name_the_key(model):
+    p, reg, kin = model
+    with pytest.raises(ParameterError, match='estimation.svf_bandwidth'):
+        ContactEstimator(p, regressor=reg, kinematics=kin, svf_bandwidth=-1.0)
+    with pytest.raises(ParameterError, match='estimation.regression_filter'):
+        ContactEstimator(p, regressor=reg, kinematics=kin, regression_filter='kalman')
+    with pytest.raises(ParameterError, match='estimation.svf_order'):
+        ContactEstimator(p, regressor=reg, kinematics=kin, svf_order=2)

@@ -1,0 +1,199 @@
+"""FTRLS core (eq:SPRLS_eh .. eq:SPRLS_lyapd4) on synthetic linear data tau = Y h (no noise)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from quadmanip_estimation.ftrls import FTRLS, adaptive_forgetting_factor
+
+DT = 1e-3
+
+
+def _is_spd(P: np.ndarray) -> bool:
+    return np.array_equal(P, P.T) and bool(np.linalg.eigvalsh(P).min() > 0.0)
+
+
+def test_forgetting_factor_eq_SPRLS_Rg():
+    # eta = eta_min + (1 - eta_min) 2^-NINT(gamma ||e||^2)
+    assert adaptive_forgetting_factor(0.0, 0.8, 5.0) == 1.0
+    assert adaptive_forgetting_factor(0.099, 0.8, 5.0) == 1.0          # NINT(0.495) = 0
+    assert adaptive_forgetting_factor(0.1, 0.8, 5.0) == pytest.approx(0.9)   # NINT(0.5) = 1
+    assert adaptive_forgetting_factor(0.3, 0.8, 5.0) == pytest.approx(0.85)  # NINT(1.5) = 2
+    assert adaptive_forgetting_factor(1e9, 0.8, 5.0) == 0.8
+    assert adaptive_forgetting_factor(math.inf, 0.8, 5.0) == 0.8
+
+
+@pytest.mark.parametrize('mode', ['rate', 'factor'])
+@pytest.mark.parametrize('floor', [0.0, 1e-6])
+def test_converges_and_lyapunov_decreases(mode, floor):
+    """h_hat -> h and V = h~^T R^-1 h~ (eq:SPRLS_lyap) never increases (discrete eq:SPRLS_lyapd4)."""
+    rng = np.random.default_rng(1)
+    n = 40
+    h = rng.standard_normal(n)
+    f = FTRLS(n, 0.8, 5.0, DT, R0_inv=1e-2, mode=mode, floor=floor)
+    V_prev = f.lyapunov(h)
+    V0 = V_prev
+    for _ in range(3000):
+        Y = rng.standard_normal((8, n))
+        assert f.update(Y, Y @ h)
+        V = f.lyapunov(h)
+        # eq:SPRLS_lyapd4: dV/dt = -h~^T [Y^T Y + eta R^-1] h~ <= 0
+        assert V <= V_prev * (1.0 + 1e-9) + 1e-300
+        V_prev = V
+    assert np.max(np.abs(f.h - h)) < 1e-3     # what is left is the (forgotten) prior
+    assert V < 1e-4 * V0
+    assert _is_spd(f.R_inv)
+
+
+def test_lyapunov_contracts_by_forgetting_without_floor():
+    """Without the floor the discrete law gives V_{k+1} <= exp(-beta dt) V_k."""
+    rng = np.random.default_rng(2)
+    n = 12
+    h = rng.standard_normal(n)
+    f = FTRLS(n, 0.8, 5.0, DT, R0_inv=1.0, mode='rate', floor=0.0)
+    for _ in range(500):
+        Y = rng.standard_normal((8, n)) * 0.1
+        V0 = f.lyapunov(h)
+        f.update(Y, Y @ h)
+        assert f.lyapunov(h) <= math.exp(-f.forgetting_rate * DT) * V0 * (1 + 1e-9)
+
+
+def _tracking_time(mode: str, fixed_eta, step_at: float = 5.0, T: float = 15.0,
+                   period: float = DT) -> float:
+    """Time after a step of one parameter (a stiffness, 0.1 -> 0.3) until |h_hat - h| < 5 % of the new
+    value for good (a contact-like regressor: the stiffness column is chi_e ~ 1)."""
+    rng = np.random.default_rng(3)
+    n = 16
+    h = rng.uniform(0.05, 0.5, n)
+    k_s = 2
+    h[k_s] = 0.1
+    f = FTRLS(n, 0.8, 5.0, DT, R0_inv=1e-2, mode=mode, fixed_eta=fixed_eta, forgetting_period=period,
+              floor=1e-6)
+    n_steps = int(T / DT)
+    last_bad = None
+    for k in range(n_steps):
+        t = k * DT
+        if t >= step_at:
+            h[k_s] = 0.3
+        Y = rng.standard_normal((8, n))
+        f.update(Y, Y @ h)
+        if t >= step_at and abs(f.h[k_s] - h[k_s]) > 0.05 * h[k_s]:
+            last_bad = t
+    if last_bad is not None and last_bad > T - 1.0:
+        return math.inf                          # not settled within the run
+    return (last_bad or step_at) - step_at + DT
+
+
+def test_adaptive_forgetting_tracks_faster_than_fixed_slow_forgetting(capsys):
+    """A stiffness step 0.1 -> 0.3 (residual ~ 1 N >> 1/sqrt(gamma_g)): time to within 5 %.
+
+    mode "factor" (eta = fraction kept per sample): adaptive vs fixed eta = 1 (no forgetting: the
+    classic slow case) and fixed eta = eta_min. mode "rate" (eq:SPRLS_R literal, eta in 1/s):
+    adaptive vs fixed eta = eta_min (slowest forgetting rate) and 1.0.
+    """
+    t = {
+        'factor adaptive': _tracking_time('factor', None),
+        'factor fixed 0.999': _tracking_time('factor', 0.999),
+        'factor fixed 1.0': _tracking_time('factor', 1.0),
+        'factor fixed 0.8': _tracking_time('factor', 0.8),
+        'rate adaptive': _tracking_time('rate', None),
+        'rate fixed 0.8': _tracking_time('rate', 0.8),
+        'rate fixed 1.0': _tracking_time('rate', 1.0),
+    }
+    with capsys.disabled():
+        print('\n5 % tracking time after a stiffness step [s]: '
+              + ', '.join(f'{k} {v:.3f}' for k, v in t.items()))
+    assert t['factor adaptive'] < 1.0 and math.isinf(t['factor fixed 1.0'])
+    assert t['factor adaptive'] < t['factor fixed 0.999']
+    assert t['rate adaptive'] < t['rate fixed 0.8']
+    # the literal reading: a large residual *lowers* the forgetting rate, so fixed 1/s is faster
+    assert t['rate fixed 1.0'] <= t['rate adaptive']
+
+
+def test_mask_and_known_parameters():
+    rng = np.random.default_rng(4)
+    n = 10
+    h = rng.standard_normal(n)
+    mask = np.ones(n, dtype=bool)
+    mask[[1, 5]] = False
+    h0 = np.zeros(n)
+    h0[[1, 5]] = h[[1, 5]]                       # known parameters, held
+    f = FTRLS(n, R0_inv=1e-2, h0=h0, mask=mask)
+    g = FTRLS(n, R0_inv=1e-2, h0=np.where(mask, 0.0, 0.0), mask=mask)   # known part via tau_known
+    assert f.R_inv.shape == (8, 8)
+    for _ in range(2000):
+        Y = rng.standard_normal((8, n))
+        tau = Y @ h
+        f.update(Y, tau)
+        g.update(Y, tau, tau_known=Y[:, [1, 5]] @ h[[1, 5]])
+    assert np.array_equal(f.h[[1, 5]], h[[1, 5]])
+    assert np.max(np.abs(f.h - h)) < 1e-3
+    assert np.max(np.abs(g.h[mask] - f.h[mask])) < 1e-12    # the two ways agree
+    assert np.all(g.h[~mask] == 0.0)
+
+
+@pytest.mark.filterwarnings('ignore::RuntimeWarning')
+@pytest.mark.parametrize('bad', ['nan_Y', 'inf_tau', 'nan_known', 'overflow', 'ill_conditioned'])
+def test_bad_input_is_skipped_counted_and_recovered(bad):
+    rng = np.random.default_rng(5)
+    n = 20
+    h = rng.standard_normal(n)
+    f = FTRLS(n, R0_inv=1e-2, floor=1e-6, max_condition=1e12)
+    for _ in range(300):
+        Y = rng.standard_normal((8, n))
+        assert f.update(Y, Y @ h)
+    h_before, P_before = f.h.copy(), f.R_inv.copy()
+    Y = rng.standard_normal((8, n))
+    tau = Y @ h
+    known = None
+    if bad == 'nan_Y':
+        Y[3, 7] = np.nan
+    elif bad == 'inf_tau':
+        tau[2] = np.inf
+    elif bad == 'nan_known':
+        known = np.zeros(8)
+        known[0] = np.nan
+    elif bad == 'overflow':
+        Y *= 1e200
+        tau = Y @ h
+    elif bad == 'ill_conditioned':
+        Y[:] = 0.0
+        Y[0, 0] = 1e9                            # one direction 1e15 times the others
+    for _ in range(5):
+        assert f.update(Y, tau, tau_known=known) is False
+    assert f.skipped == 5 and f.last_skip_reason
+    assert np.array_equal(f.h, h_before)
+    assert np.array_equal(f.R_inv, P_before)
+    assert _is_spd(f.R_inv)
+    # recovery: the estimate keeps converging on good data
+    for _ in range(1000):
+        Y = rng.standard_normal((8, n))
+        assert f.update(Y, Y @ h)
+    assert np.max(np.abs(f.h - h)) < 1e-3 and f.skipped == 5
+
+
+def test_no_excitation_keeps_information_floor():
+    """Forgetting towards eps I: with Y = 0 for a long time R^-1 stays SPD with lambda_min >= eps."""
+    n = 8
+    f = FTRLS(n, R0_inv=1.0, floor=1e-3, mode='rate')
+    Y = np.zeros((8, n))
+    for _ in range(20000):                       # 20 s of nothing
+        assert f.update(Y, np.zeros(8))
+    lam = np.linalg.eigvalsh(f.R_inv)
+    assert lam.min() >= 1e-3 * (1 - 1e-9) and lam.max() < 1e-3 + 1e-7 + math.exp(-0.8 * 20)
+    assert np.all(f.h == 0.0)
+
+
+def test_input_validation():
+    with pytest.raises(ValueError, match='min_forgetting_factor'):
+        FTRLS(4, eta_min=0.0)
+    with pytest.raises(ValueError, match='positive definite'):
+        FTRLS(3, R0_inv=-np.eye(3))
+    with pytest.raises(ValueError, match='forgetting_mode'):
+        FTRLS(3, mode='bogus')
+    f = FTRLS(3)
+    with pytest.raises(ValueError):
+        f.update(np.zeros((8, 4)), np.zeros(8))
