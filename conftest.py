@@ -7,7 +7,7 @@ package (installed by colcon). Importing the real packages first, here, prevents
 """
 import importlib
 
-for _name in ("quadmanip_model", "quadmanip_sim", "quadmanip_control", "quadmanip_estimation",
+for _name in ("quadmanip_model", "quadmanip_ros", "quadmanip_sim", "quadmanip_control", "quadmanip_estimation",
               "quadmanip_bringup"):
     try:
         importlib.import_module(_name)

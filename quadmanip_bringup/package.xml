@@ -12,6 +12,7 @@
   <exec_depend>quadmanip_control</exec_depend>
   <exec_depend>quadmanip_estimation</exec_depend>
   <exec_depend>quadmanip_msgs</exec_depend>
+  <exec_depend>quadmanip_ros</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <test_depend>python3-pytest</test_depend>
 

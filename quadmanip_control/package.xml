@@ -9,6 +9,7 @@
 
   <exec_depend>quadmanip_model</exec_depend>
   <exec_depend>quadmanip_msgs</exec_depend>
+  <exec_depend>quadmanip_ros</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
