@@ -7,7 +7,7 @@ OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.E
 
 
 def status(name: str, level: int, message: str, values: dict) -> DiagnosticStatus:
-    s = DiagnosticStatus(level=bytes([level]), name=name, message=message, hardware_id="quadmanip")
+    s = DiagnosticStatus(level=level, name=name, message=message, hardware_id="quadmanip")
     s.values = [KeyValue(key=str(k), value=(f"{v:.6g}" if isinstance(v, float) else str(v))) for k, v in values.items()]
     return s
 

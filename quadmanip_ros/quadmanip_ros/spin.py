@@ -1,9 +1,13 @@
 """Run rclpy nodes until SIGINT/SIGTERM, with a clean shutdown.
 
-Uses `rclpy.experimental.EventsExecutor` driven by `spin_until_future_complete` on a stop future that
-the signal handlers complete (a bare `EventsExecutor.spin()` was seen to ignore SIGINT/SIGTERM with
-these wheels). rclpy's own signal handlers are disabled so that ours run; a node may also request the
-stop itself (e.g. the plant when its scenario ends) through `Stopper.stop()`.
+The default executor is rclpy's `SingleThreadedExecutor`, driven by a `spin_once` loop that checks a
+stop flag set by our SIGINT/SIGTERM handlers (rclpy's own handlers are disabled so that ours run). A
+node may also request the stop itself (e.g. the plant when its scenario ends) through `Stopper.stop()`.
+
+`rclpy.experimental.EventsExecutor` (Jazzy wheels, rclpy 7.1.6) is available as `executor="events"`,
+but measured here it is not safe as the default: `spin_until_future_complete` and `spin` never hand
+control back to the interpreter, so Python signal handlers and a stop requested from a timer are not
+seen (the process had to be SIGKILLed), and with raw subscriptions `spin_once` raises SystemError.
 """
 from __future__ import annotations
 
@@ -38,7 +42,7 @@ def make_executor(kind: str = "events"):
     raise ValueError(f"unknown executor {kind!r} (events | single)")
 
 
-def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, executor: str = "events") -> int:
+def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, executor: str = "single") -> int:
     """Create the nodes (each factory gets the Stopper), spin them until a signal or a stop request,
     destroy them, shut rclpy down. Returns the exit code."""
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
@@ -57,7 +61,11 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
             nodes.append(f(stopper))
         for n in nodes:
             ex.add_node(n)
-        ex.spin_until_future_complete(stopper.future)
+        if executor == "events":
+            ex.spin_until_future_complete(stopper.future)
+        else:
+            while not stopper.future.done():
+                ex.spin_once(timeout_sec=0.1)
     finally:
         for n in nodes:
             close = getattr(n, "close", None)

@@ -1,0 +1,326 @@
+"""The recorder node ``quadmanip_recorder``: raw CDR subscriptions written to a rosbag2 MCAP bag.
+
+Run: ``python -m quadmanip_bringup.recorder_node --ros-args -p output:=DIR -p topics:="['/a:pkg/msg/T']"``
+
+- Topics: parameter ``topics`` lists ``name:pkg/msg/Type``; empty means discover every topic of the
+  graph (except ``exclude``) every ``discover_period`` seconds.
+- Subscriptions are ``raw=True`` (no deserialisation), reliable, volatile, keep-last ``qos_depth``.
+  Discovered topics whose publishers are not all reliable are subscribed best-effort, as rosbag2 does.
+- Time: log time = receive time on the node's clock, as Jazzy's ``ros2 bag record`` does; with
+  ``use_sim_time:=true`` that clock follows ``/clock`` (lockstep sim time; 0 before the first /clock).
+  Publish time = the DDS source timestamp (wall clock), as rosbag2 records ``send_timestamp``.
+- The subscription callback only appends (topic, bytes, times) to a list, and takes up to
+  ``take_batch`` further messages already queued for its topic straight from the subscription (one
+  executor dispatch per message would cap the recorder at ~3 k msg/s on this machine; with the batch
+  take it kept 16 k msg/s without loss). A 20 Hz timer writes the list in one batch and lets the
+  writer flush a chunk that has been open too long.
+- SIGINT/SIGTERM: the handlers complete a future the executor spins on; the node then takes what is
+  still queued in DDS, writes it, closes the bag (metadata.yaml) and prints one line
+  ``RECORDER_SUMMARY {"bag": ..., "received": {...}, "written": {...}}`` for the runner to compare
+  with what was published. Exit status 0; 2 for an invalid parameter; 1 if writing failed.
+"""
+from __future__ import annotations
+
+import importlib
+import json
+import signal
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.exceptions import ParameterUninitializedException
+from rclpy.executors import Executor, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+
+from .bagfile import BagError, BagWriter, Duration, QosProfile, qos_yaml
+from .definitions import DefinitionError, full_type_name
+
+NODE_NAME = "quadmanip_recorder"
+DEFAULT_EXCLUDE = ["/rosout", "/parameter_events"]
+_INFINITE_NS = 9223372036854775807
+
+
+class RecorderConfigError(ValueError):
+    """An invalid recorder parameter; the message names the key, the value and what is allowed."""
+
+
+def parse_topic_spec(spec: str) -> tuple[str, str]:
+    """``'/name:pkg/msg/Type'`` -> ``('/name', 'pkg/msg/Type')``."""
+    name, sep, type_name = spec.rpartition(":")
+    if not sep or not name or not type_name:
+        raise RecorderConfigError(f"parameter 'topics': entry {spec!r} is not 'name:pkg/msg/Type'")
+    try:
+        return name.strip(), full_type_name(type_name.strip())
+    except DefinitionError as exc:
+        raise RecorderConfigError(f"parameter 'topics': entry {spec!r}: {exc}") from None
+
+
+def message_class(type_name: str) -> type:
+    """The Python message class of ``pkg/msg/Type`` (needed by rclpy even for raw subscriptions)."""
+    pkg, _, name = full_type_name(type_name).split("/")
+    try:
+        return getattr(importlib.import_module(f"{pkg}.msg"), name)
+    except (ImportError, AttributeError) as exc:
+        raise RecorderConfigError(f"message type {type_name} is not importable ({exc}); "
+                                  "is its package built and sourced?") from None
+
+
+def _duration(d: Any) -> Duration:
+    ns = int(d.nanoseconds)
+    if ns <= 0 or ns >= _INFINITE_NS:
+        return Duration(9223372036, 854775807)
+    return Duration(ns // 1_000_000_000, ns % 1_000_000_000)
+
+
+def offered_profile(qos: QoSProfile) -> QosProfile:
+    """An rclpy QoS profile as the bag's offered-QoS record."""
+    def name(policy: Any) -> str:
+        return policy.name.lower()
+    return QosProfile(history=name(qos.history), depth=int(qos.depth), reliability=name(qos.reliability),
+                      durability=name(qos.durability), deadline=_duration(qos.deadline),
+                      lifespan=_duration(qos.lifespan), liveliness=name(qos.liveliness),
+                      liveliness_lease_duration=_duration(qos.liveliness_lease_duration),
+                      avoid_ros_namespace_conventions=bool(qos.avoid_ros_namespace_conventions))
+
+
+class Recorder(Node):
+    """Subscribes raw and writes a bag. ``received``/``counts()`` are what arrived, ``written`` what is in it."""
+
+    def __init__(self, **kwargs: Any):
+        super().__init__(NODE_NAME, **kwargs)
+        ro = ParameterDescriptor(read_only=True)
+        stamp = datetime.now(timezone.utc).strftime("%Y_%m_%d-%H_%M_%S")
+        self.declare_parameter("output", f"rosbag2_{stamp}", ro)
+        self.declare_parameter("topics", Parameter.Type.STRING_ARRAY, ro)
+        self.declare_parameter("exclude", DEFAULT_EXCLUDE, ro)
+        self.declare_parameter("qos_depth", 1000, ro)
+        self.declare_parameter("compression", "zstd", ro)
+        self.declare_parameter("chunk_size", 1024 * 1024, ro)
+        self.declare_parameter("chunk_duration", 0.5, ro)
+        self.declare_parameter("discover_period", 0.5, ro)
+        self.declare_parameter("summary_path", "", ro)
+        self.declare_parameter("take_batch", 64, ro)
+
+        try:
+            specs = list(self.get_parameter("topics").value)
+        except ParameterUninitializedException:
+            specs = []
+        depth = self._int("qos_depth", 1, 1_000_000)
+        chunk_size = self._int("chunk_size", 4096, 1 << 30)
+        chunk_duration = self._float("chunk_duration", 0.001, 60.0)
+        self.discover_period = self._float("discover_period", 0.01, 60.0)
+        self.take_batch = self._int("take_batch", 1, 100_000)
+        compression = self.get_parameter("compression").value
+        if compression not in ("zstd", "none"):
+            raise RecorderConfigError(f"parameter 'compression' = {compression!r}: allowed 'zstd' or 'none'")
+        output = str(self.get_parameter("output").value)
+        if not output:
+            raise RecorderConfigError("parameter 'output' = '': a bag directory is required")
+        self.exclude = set(self.get_parameter("exclude").value or [])
+        self.summary_path = str(self.get_parameter("summary_path").value)
+        topics = [parse_topic_spec(s) for s in specs]
+        seen: set[str] = set()
+        for name, _ in topics:
+            if name in seen:
+                raise RecorderConfigError(f"parameter 'topics': {name} is listed twice")
+            seen.add(name)
+        for _, type_name in topics:
+            message_class(type_name)  # refuse an unknown type before the bag exists
+
+        self.qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                              reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+        self._offered_default = qos_yaml([QosProfile(depth=depth)])
+        try:
+            self.writer = BagWriter(output, chunk_size=chunk_size,
+                                    chunk_duration_ns=int(chunk_duration * 1e9),
+                                    chunk_wall_s=chunk_duration, compression=compression)
+        except BagError as exc:
+            raise RecorderConfigError(f"parameter 'output' = {output!r}: {exc}") from None
+        self.received: dict[str, int] = {}
+        self._pending: list[tuple[str, bytes, int, int]] = []
+        self._topic_subs: dict[str, Any] = {}
+        self.failed: str | None = None
+        self._discover = not topics
+        self._last_discovery = -1e9
+        try:
+            for name, type_name in topics:
+                self._subscribe(self.resolve_topic_name(name), type_name, self._offered_default, self.qos)
+        except BaseException:
+            self.writer.close()
+            raise
+        self.create_timer(0.05, self._on_timer)
+        if self._discover:
+            self._discover_topics()
+
+    # -- parameters
+
+    def _int(self, key: str, lo: int, hi: int) -> int:
+        value = self.get_parameter(key).value
+        if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= hi:
+            raise RecorderConfigError(f"parameter {key!r} = {value!r}: allowed an integer in [{lo}, {hi}]")
+        return value
+
+    def _float(self, key: str, lo: float, hi: float) -> float:
+        value = self.get_parameter(key).value
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not lo <= value <= hi:
+            raise RecorderConfigError(f"parameter {key!r} = {value!r}: allowed a number in [{lo}, {hi}] s")
+        return float(value)
+
+    # -- subscriptions
+
+    def _subscribe(self, name: str, type_name: str, offered_yaml: str, qos: QoSProfile) -> None:
+        cls = message_class(type_name)
+        self.writer.add_topic(name, type_name, offered_yaml)
+        self.received[name] = 0
+        clock = self.get_clock()
+        pending = self._pending
+        received = self.received
+
+        sub: Any = None
+        batch = self.take_batch
+
+        def on_message(data: bytes, info: dict[str, Any], topic: str = name) -> None:
+            now = clock.now().nanoseconds
+            pending.append((topic, data, now, info.get("source_timestamp") or now))
+            n = 1
+            # Under load, take what else is queued for this topic here: one executor dispatch per
+            # message costs far more than the take itself.
+            if batch > 1:
+                with sub.handle:
+                    while n < batch:
+                        taken = sub.handle.take_message(cls, True)
+                        if taken is None:
+                            break
+                        now = clock.now().nanoseconds
+                        pending.append((topic, taken[0], now, taken[1].get("source_timestamp") or now))
+                        n += 1
+            received[topic] += n
+
+        sub = self.create_subscription(cls, name, on_message, qos, raw=True)
+        self._topic_subs[name] = sub
+        self.get_logger().info(f"recording {name} [{type_name}]")
+
+    def _discover_topics(self) -> None:
+        self._last_discovery = time.monotonic()
+        for name, types in self.get_topic_names_and_types():
+            if name in self._topic_subs or name in self.exclude:
+                continue
+            if len(types) != 1:
+                self.get_logger().warning(f"not recording {name}: more than one type {types}", once=True)
+                continue
+            publishers = self.get_publishers_info_by_topic(name)
+            if not publishers:
+                continue
+            offered = [offered_profile(p.qos_profile) for p in publishers]
+            qos = self.qos
+            if any(p.reliability != "reliable" for p in offered):
+                qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.qos.depth,
+                                 reliability=ReliabilityPolicy.BEST_EFFORT,
+                                 durability=DurabilityPolicy.VOLATILE)
+            try:
+                self._subscribe(name, types[0], qos_yaml(offered), qos)
+            except (RecorderConfigError, BagError) as exc:
+                self._topic_subs[name] = None
+                self.get_logger().warning(f"not recording {name}: {exc}")
+
+    # -- writing
+
+    def _on_timer(self) -> None:
+        try:
+            self.write_pending()
+            self.writer.flush_due()
+        except BagError as exc:
+            self.failed = str(exc)
+            self.get_logger().error(f"writing the bag failed: {exc}")
+        if self._discover and time.monotonic() - self._last_discovery >= self.discover_period:
+            self._discover_topics()
+
+    def write_pending(self) -> None:
+        """Write every message taken so far, in arrival order."""
+        if not self._pending:
+            return
+        batch = self._pending[:]
+        del self._pending[:]
+        write = self.writer.write
+        for topic, data, log_ns, pub_ns in batch:
+            write(topic, data, log_ns, pub_ns)
+
+    def counts(self) -> dict[str, int]:
+        """Messages received per topic."""
+        return dict(self.received)
+
+    def close(self) -> dict[str, Any]:
+        """Write what is pending, finalise the bag and return the summary."""
+        try:
+            self.write_pending()
+        except BagError as exc:
+            self.failed = str(exc)
+        self.writer.close()
+        summary = {"bag": str(self.writer.directory), "received": self.counts(),
+                   "written": self.writer.counts(), "failed": self.failed}
+        if self.summary_path:
+            Path(self.summary_path).write_text(json.dumps(summary, indent=1) + "\n", encoding="utf-8")
+        return summary
+
+
+def drain(executor: Executor, recorder: Recorder, idle_s: float = 0.2, limit_s: float = 5.0) -> None:
+    """Take what DDS still holds for the recorder: spin until nothing arrived for ``idle_s``."""
+    start = last_change = time.monotonic()
+    total = sum(recorder.received.values())
+    while time.monotonic() - last_change < idle_s and time.monotonic() - start < limit_s:
+        executor.spin_once(timeout_sec=0.02)
+        now_total = sum(recorder.received.values())
+        if now_total != total:
+            total, last_change = now_total, time.monotonic()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = list(sys.argv if argv is None else argv)
+    # rclpy's own handlers would shut the context down before the last messages are taken; ours only
+    # set a flag that the spin loop checks (nothing else: a handler must not take locks).
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop: dict[str, int] = {}
+
+    def request_stop(signum: int, _frame: Any) -> None:
+        stop.setdefault("signal", signum)
+
+    previous = {s: signal.signal(s, request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        try:
+            recorder = Recorder()
+        except (RecorderConfigError, BagError) as exc:
+            print(f"{NODE_NAME}: {exc}", file=sys.stderr, flush=True)
+            return 2
+        executor = SingleThreadedExecutor()
+        executor.add_node(recorder)
+        print("RECORDER_READY " + json.dumps({"bag": str(recorder.writer.directory),
+                                              "topics": sorted(recorder.received)}), flush=True)
+        try:
+            # spin_once in a Python loop: Python runs signal handlers only between bytecodes of the
+            # main thread, so the loop returns to Python at least every 0.1 s (and the 20 Hz timer
+            # wakes the wait). rclpy.experimental.EventsExecutor is not used: with raw subscriptions
+            # its spin_once raises SystemError, and its spin() never returns to Python for signals.
+            while "signal" not in stop and recorder.failed is None:
+                executor.spin_once(timeout_sec=0.1)
+            drain(executor, recorder)
+        finally:
+            summary = recorder.close()
+            print("RECORDER_SUMMARY " + json.dumps(summary), flush=True)
+            executor.remove_node(recorder)
+            recorder.destroy_node()
+        return 1 if summary["failed"] else 0
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

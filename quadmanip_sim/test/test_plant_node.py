@@ -1,0 +1,89 @@
+"""Plant node in lockstep: one measurement per tick, never a tick without a command, and a missing
+command becomes a reported fault (exit code 3) within the timeout instead of a hang."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from quadmanip_bringup.isolation import acquire_domain
+from quadmanip_model.input_map import hover_input
+from quadmanip_model.params import Params
+
+pytestmark = pytest.mark.ros
+
+
+def _start_plant(env, *ros_args):
+    return subprocess.Popen([sys.executable, "-m", "quadmanip_sim.plant_node", "--ros-args", *ros_args],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+
+
+def _kill(p):
+    if p.poll() is None:
+        os.killpg(p.pid, signal.SIGKILL)
+    p.wait(timeout=10)
+
+
+def test_lockstep_one_measurement_per_command_then_timeout_fault():
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+
+    from quadmanip_msgs.msg import ActuatorCommand, Measurement
+    from quadmanip_ros import convert, topics
+
+    lease = acquire_domain()
+    env = lease.env()
+    answer_until = 150          # answer ticks 0..149, then go silent
+    timeout_s = 1.0
+    plant = _start_plant(env, "-p", "duration:=0.5", "-p", f"command_timeout:={timeout_s}",
+                         "-p", "wait_for_subscribers:=1")
+    saved = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
+    os.environ.update(ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"], ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        node = Node("fake_controller", namespace=topics.NAMESPACE, context=ctx)
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        u = hover_input(Params.load())
+        pub = node.create_publisher(ActuatorCommand, topics.ACTUATOR_CMD.name, topics.reliable())
+        ticks, silent_since = [], [None]
+        cmd = ActuatorCommand()
+
+        def on_meas(m: Measurement):
+            ticks.append(m.tick)
+            if m.tick < answer_until:
+                pub.publish(convert.actuator(cmd, m.tick, m.tick * 1_000_000, u, 0))
+            elif silent_since[0] is None:
+                silent_since[0] = time.monotonic()
+
+        node.create_subscription(Measurement, topics.MEASUREMENT.name, on_meas, topics.reliable())
+        deadline = time.monotonic() + 60.0   # failure bound only
+        while plant.poll() is None and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.05)
+        for _ in range(20):                 # drain what is still in flight
+            ex.spin_once(timeout_sec=0.01)
+        exited_at = time.monotonic()
+        out = plant.stdout.read()
+        assert plant.returncode == 3, f"plant exit code {plant.returncode}, log:\n{out}"
+        assert ticks == list(range(answer_until + 1)), "one measurement per tick, none without a command"
+        assert "FAULT: no actuator command for tick 150" in out, out
+        assert silent_since[0] is not None and exited_at - silent_since[0] < timeout_s + 5.0
+        node.destroy_node()
+    finally:
+        ctx.try_shutdown()
+        _kill(plant)
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+        lease.release()
