@@ -54,18 +54,31 @@
       rate: 1000.0                  # [Hz] [text]
       dob:
         # zeta = [x, y, z, psi, theta1, theta2]; sigma = [theta, phi]
-        zeta_nominal_inertia: [0.02, 0.02, 2.0, 0.05, 0.01, 0.01]   # M_n_zeta [Table CP]
-        sigma_nominal_inertia: [0.05, 0.05]                         # M_n_sigma [Table CP]
+        # M_n [chosen] (Table CP: zeta {0.02, 0.02, 2, 0.05, 0.01, 0.01}, sigma {0.05, 0.05}): with the
+        # paper's sensor noise the Table values saturate the actuators (and theta2 is unstable), see
+        # deviations "Control"; here alpha = M_n/M_ii = 0.3, 0.3, 0.1, 0.05, 1, 1 and 0.5, 0.5
+        zeta_nominal_inertia: [0.36, 0.36, 0.12, 0.0012, 0.0016, 0.00027]   # M_n_zeta [chosen]
+        sigma_nominal_inertia: [0.0075, 0.008]                              # M_n_sigma [chosen]
         velocity_filter_bandwidth: 100.0                            # g_v [rad/s] [Table CP], all axes
-        zeta_bandwidth: [800.0, 800.0, 40.0, 60.0, 60.0, 60.0]      # g_i [rad/s] [chosen] see deviations
-        sigma_bandwidth: [15.0, 15.0]                               # g_sigma [rad/s] [chosen]
+        zeta_bandwidth: [2.0, 2.0, 5.0, 10.0, 20.0, 20.0]           # g_i [rad/s] [chosen] see deviations
+        sigma_bandwidth: [5.0, 5.0]                                 # g_sigma [rad/s] [chosen]
       attitude:
-        kp: [20.0, 20.0]            # K_p_sigma [Table CP] "K_p / K_d = 20 I2" -- reading in deviations
-        kd: [20.0, 20.0]            # K_d_sigma
+        # Table CP "K_p / K_d = 20 I2" read as the ratio K_p / K_d = 20 1/s [chosen reading, deviations];
+        # K_d = 40 1/s [chosen] -> K_p = 800 1/s^2 (omega_n 28.3 rad/s, zeta 0.707)
+        kp: [800.0, 800.0]          # K_p_sigma [1/s^2]
+        kd: [40.0, 40.0]            # K_d_sigma [1/s]
+        # not yet in the schema, defaults in quadmanip_control/controller.py [chosen]:
+        #   reference_bandwidth: 40.0   2nd-order prefilter on sigma_b,r [rad/s]
+        #   max_tilt: 0.6               limit on sigma_b,r [rad]
       impedance:
         stiffness: [20.0, 20.0, 30.0, 50.0, 100.0, 500.0]           # S_c,d [Table CP]
         damping: [15.0, 15.0, 25.0, 100.0, 100.0, 100.0]            # D_c,d [Table CP]
         jacobian_damping_threshold: 1.0e-3   # [chosen] sigma_min of J_zeta below which a damped inverse is used
+        # not yet in the schema, defaults in quadmanip_control/controller.py [chosen]:
+        #   sigma_mode: smoothed            sigma in eq:xedot/eq:qdd_des through a 2nd-order low-pass
+        #   sigma_bandwidth: 2.0            [rad/s] of that low-pass
+        #   inversion: decoupled            eq:qdd_des without the joint -> EE-position block
+        #   quadratic_velocity_bandwidth: 10.0   [rad/s] rate filter of the dJ dq terms
     estimation:
       min_forgetting_factor: 0.8    # eta_h^min [Table CP]
       forgetting_gain: 5.0          # gamma_g [Table CP]

@@ -48,7 +48,7 @@ def test_flatten_unflatten_round_trip(p):
     tree = p.to_tree()
     flat = flatten(tree)
     assert flat['robot.base.mass'] == 1.0
-    assert flat['control.dob.zeta_bandwidth'] == [800.0, 800.0, 40.0, 60.0, 60.0, 60.0]
+    assert flat['control.impedance.stiffness'] == [20.0, 20.0, 30.0, 50.0, 100.0, 500.0]  # Table CP
     assert unflatten(flat) == tree
     p2 = Params.from_tree(tree)
     assert flatten(p2.to_tree()) == flat

@@ -1,0 +1,512 @@
+"""One control cycle, split as the nodes run it (docs/architecture.md section 2, the paper's
+"Details of the proposed control system" figure):
+
+1. :class:`ImpedanceStage` (impedance node): measured q, the end-effector reference and the
+   contact-wrench estimate -> ddzeta_des, via eq:xe_des (impedance law) and eq:qdd_des (task->joint).
+2. :class:`DObStage` (DOb node): measured q and ddzeta_des -> zeta DOb (eq:tau) -> sigma reference
+   (eq:sigmad) -> attitude PD (eq:K_sig) -> sigma DOb (eq:tau) -> allocation (eq:ufinal) -> u.
+
+:class:`Controller` chains both for the in-process engine and the tests.
+
+Every stage has explicit state (filters, last good values) in preallocated arrays, exposes its
+state as a vector (:meth:`state_vector`, for the linear analysis) and follows one NaN policy: a
+non-finite component of q_meas is replaced by its prediction q_last + dt dq_hat (the filters never
+see a NaN); any other non-finite input (reference, wrench estimate, ddzeta_des) or a non-finite
+result makes the stage output its last safe value (DObStage: the last safe u, initially the hover
+command); every such tick is counted in ``faults`` (and the reason in ``last_fault``). u is never
+NaN.
+
+Settings beyond the parameter schema (read from ``params.extras``, defaults below, all [chosen] and
+explained in docs/deviations.md, "Control"):
+
+* ``control.attitude.reference_bandwidth`` [rad/s]: critically damped 2nd-order prefilter on
+  sigma_b,r (0 = off, the paper). Default 40.
+* ``control.attitude.max_tilt`` [rad]: limit on sigma_b,r (0 = none). Default 0.6.
+* ``control.impedance.sigma_mode``: how sigma enters eq:xedot/eq:qdd_des -- ``"smoothed"``
+  (sigma through a critically damped 2nd-order low-pass of ``sigma_bandwidth``, whose rate and
+  acceleration feed eq:qdd_des) or ``"measured"`` (the paper as printed: measured sigma, its filtered
+  rate, and ddsigma = the previous tick's ddsigma_des). Default ``"smoothed"``.
+* ``control.impedance.sigma_bandwidth`` [rad/s]. Default 2.0.
+* ``control.impedance.quadratic_velocity_bandwidth`` [rad/s]: bandwidth of the second velocity
+  filter whose output feeds the rate-quadratic terms of eq:qdd_des (dJ dq). Default 10.
+* ``control.impedance.inversion``: ``"decoupled"`` or ``"full"`` (eq:qdd_des as printed); see
+  :class:`.impedance.TaskToJoint`. Default ``"decoupled"``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Optional, Tuple
+
+import numpy as np
+
+from quadmanip_model.filters import VelocityFilter
+from quadmanip_model.kinematics import SIGMA_IDX, ZETA_IDX
+
+from .allocation import Allocator
+from .attitude import AttitudePD, ReferenceFilter, SigmaReference
+from .dob import DOb
+from .impedance import ImpedanceLaw, TaskToJoint
+
+__all__ = ['ControllerConfig', 'ImpedanceStage', 'DObStage', 'Controller', 'ZETA_NAMES', 'SIGMA_NAMES']
+
+ZETA_NAMES = ('x', 'y', 'z', 'psi', 'theta1', 'theta2')
+SIGMA_NAMES = ('theta', 'phi')
+
+_EXTRA_DEFAULTS = {
+    'control.attitude.reference_bandwidth': 40.0,
+    'control.attitude.max_tilt': 0.6,
+    'control.attitude.min_thrust': 0.1,
+    'control.impedance.sigma_mode': 'smoothed',
+    'control.impedance.sigma_bandwidth': 2.0,
+    'control.impedance.inversion': 'decoupled',
+    'control.impedance.quadratic_velocity_bandwidth': 10.0,
+}
+
+
+@dataclass
+class ControllerConfig:
+    """Resolved controller numbers (SI). Build with :meth:`from_params`."""
+
+    dt: float
+    Mn_zeta: np.ndarray
+    g_zeta: np.ndarray
+    Mn_sigma: np.ndarray
+    g_sigma: np.ndarray
+    gv: float
+    kp: np.ndarray
+    kd: np.ndarray
+    S: np.ndarray
+    D: np.ndarray
+    jacobian_damping_threshold: float
+    reference_bandwidth: float = 40.0
+    max_tilt: float = 0.6
+    min_thrust: float = 0.1
+    sigma_mode: str = 'smoothed'
+    sigma_bandwidth: float = 2.0
+    inversion: str = 'decoupled'
+    quadratic_velocity_bandwidth: float = 10.0
+    extras_used: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_params(cls, params: Any, **overrides: Any) -> 'ControllerConfig':
+        c = params.control
+        extras = dict(getattr(params, 'extras', {}) or {})
+        ex = {k: extras.get(k, v) for k, v in _EXTRA_DEFAULTS.items()}
+        cfg = cls(
+            dt=float(c.dt),
+            Mn_zeta=np.array(c.dob.zeta_nominal_inertia, dtype=float),
+            g_zeta=np.array(c.dob.zeta_bandwidth, dtype=float),
+            Mn_sigma=np.array(c.dob.sigma_nominal_inertia, dtype=float),
+            g_sigma=np.array(c.dob.sigma_bandwidth, dtype=float),
+            gv=float(c.dob.velocity_filter_bandwidth),
+            kp=np.array(c.attitude.kp, dtype=float),
+            kd=np.array(c.attitude.kd, dtype=float),
+            S=np.array(c.impedance.stiffness, dtype=float),
+            D=np.array(c.impedance.damping, dtype=float),
+            jacobian_damping_threshold=float(c.impedance.jacobian_damping_threshold),
+            reference_bandwidth=float(ex['control.attitude.reference_bandwidth']),
+            max_tilt=float(ex['control.attitude.max_tilt']),
+            min_thrust=float(ex['control.attitude.min_thrust']),
+            sigma_mode=str(ex['control.impedance.sigma_mode']),
+            sigma_bandwidth=float(ex['control.impedance.sigma_bandwidth']),
+            inversion=str(ex['control.impedance.inversion']),
+            quadratic_velocity_bandwidth=float(ex['control.impedance.quadratic_velocity_bandwidth']),
+            extras_used=ex,
+        )
+        for k, v in overrides.items():
+            if not hasattr(cfg, k):
+                raise ValueError(f'ControllerConfig: unknown override {k!r}')
+            setattr(cfg, k, np.array(v, dtype=float) if isinstance(v, (list, tuple)) else v)
+        if cfg.sigma_mode not in ('smoothed', 'measured'):
+            raise ValueError(f"control.impedance.sigma_mode = {cfg.sigma_mode!r}: must be 'smoothed' or 'measured'")
+        if cfg.sigma_mode == 'smoothed' and not cfg.sigma_bandwidth > 0:
+            raise ValueError(f'control.impedance.sigma_bandwidth = {cfg.sigma_bandwidth!r}: must be > 0 [rad/s]')
+        return cfg
+
+
+def _sanitize_q(q_meas: np.ndarray, q_last: np.ndarray, dq_hat: np.ndarray, dt: float, out: np.ndarray,
+                primed: bool) -> bool:
+    """out = q_meas with non-finite components predicted; returns True if any was replaced."""
+    q = np.asarray(q_meas, dtype=float)
+    if q.shape != (8,):
+        if not primed:
+            raise ValueError(f'q_meas has shape {q.shape}, expected (8,)')
+        np.multiply(dq_hat, dt, out=out)
+        out += q_last
+        return True
+    bad = ~np.isfinite(q)
+    if not bad.any():
+        out[:] = q
+        return False
+    if not primed:
+        raise ValueError('the first measurement after reset must be finite')
+    out[:] = np.where(bad, q_last + dt * dq_hat, q)
+    return True
+
+
+class ImpedanceStage:
+    """eq:xe_des + eq:qdd_des: ``step(q_meas, ref, F_e_hat, ddsigma=None) -> ddzeta_des`` (6,).
+
+    Args:
+        cfg: :class:`ControllerConfig`.
+        kinematics: ``quadmanip_model.kinematics.Kinematics``.
+
+    ``ref`` is a tuple (chi_r, dchi_r, ddchi_r) of (6,) arrays [m, rad, /s, /s^2]; F_e_hat (6,)
+    [N, N m] (None = zero). ``ddsigma`` is used in sigma_mode "measured" only (the previous tick's
+    ddsigma_des from the DOb stage; None = 0).
+
+    Attributes (read-only views, updated every tick): chi_e, dchi_e (the pose and rate fed back),
+    ddchi_des, ddzeta_des, dq_hat, sigma_s (2,), faults, last_fault, singular_count.
+    """
+
+    def __init__(self, cfg: ControllerConfig, kinematics: Any) -> None:
+        self.cfg = cfg
+        self.kin = kinematics
+        self.dt = cfg.dt
+        self.vf = VelocityFilter(cfg.gv, cfg.dt, 8)
+        self.vf_quad = VelocityFilter(cfg.quadratic_velocity_bandwidth, cfg.dt, 8)
+        self.law = ImpedanceLaw(cfg.S, cfg.D)
+        self.t2j = TaskToJoint(kinematics, cfg.jacobian_damping_threshold, cfg.inversion)
+        self.smoother = ReferenceFilter(cfg.sigma_bandwidth if cfg.sigma_mode == 'smoothed' else 0.0, cfg.dt, 2)
+        self.q = np.zeros(8)
+        self.q_last = np.zeros(8)
+        self.dq_hat = np.zeros(8)
+        self.q_fb = np.zeros(8)
+        self.dq_fb = np.zeros(8)
+        self.dq_quad = np.zeros(8)
+        self.dq_quad_fb = np.zeros(8)
+        self.ddsigma = np.zeros(2)
+        self.sigma_s = np.zeros(2)
+        self.chi_e = np.zeros(6)
+        self.dchi_e = np.zeros(6)
+        self.ddchi_des = np.zeros(6)
+        self.ddzeta_des = np.zeros(6)
+        self._ref_good = (np.zeros(6), np.zeros(6), np.zeros(6))
+        self._F_good = np.zeros(6)
+        self.faults = 0
+        self.last_fault = ''
+        self._primed = False
+
+    @property
+    def singular_count(self) -> int:
+        return self.t2j.singular_count
+
+    def reset(self, q0: np.ndarray, ref0: Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]] = None) -> None:
+        """Start at rest at q0 (8,); ref0 the reference to hold if the first one is bad."""
+        q0 = np.asarray(q0, dtype=float)
+        self.vf.reset(q0, 0.0)
+        self.vf_quad.reset(q0, 0.0)
+        self.q_last[:] = q0
+        self.dq_hat[:] = 0.0
+        self.dq_quad[:] = 0.0
+        self.smoother.reset(q0[SIGMA_IDX])
+        self.ddzeta_des[:] = 0.0
+        if ref0 is None:
+            chi0 = self.kin.end_effector(q0)
+            ref0 = (chi0, np.zeros(6), np.zeros(6))
+        self._ref_good = tuple(np.array(r, dtype=float) for r in ref0)
+        self._F_good[:] = 0.0
+        self.faults = 0
+        self.last_fault = ''
+        self._primed = True
+
+    def _fault(self, why: str) -> None:
+        self.faults += 1
+        self.last_fault = why
+
+    def step(self, q_meas: np.ndarray, ref: Tuple[np.ndarray, np.ndarray, np.ndarray],
+             F_e_hat: Optional[np.ndarray] = None, ddsigma: Optional[np.ndarray] = None) -> np.ndarray:
+        """ddzeta_des (6,) [m/s^2, rad/s^2] for this tick (array updated in place)."""
+        if not self._primed:
+            self.reset(np.asarray(q_meas, dtype=float))
+        if _sanitize_q(q_meas, self.q_last, self.dq_hat, self.dt, self.q, self._primed):
+            self._fault('q_meas not finite')
+        self.dq_hat[:] = self.vf.step(self.q)
+        self.dq_quad[:] = self.vf_quad.step(self.q)
+        self.q_last[:] = self.q
+        # reference
+        try:
+            chi_r, dchi_r, ddchi_r = (np.asarray(r, dtype=float) for r in ref)
+            ok = (chi_r.shape == (6,) and dchi_r.shape == (6,) and ddchi_r.shape == (6,)
+                  and np.isfinite(chi_r).all() and np.isfinite(dchi_r).all() and np.isfinite(ddchi_r).all())
+        except (TypeError, ValueError):
+            ok = False
+        if ok:
+            self._ref_good = (chi_r, dchi_r, ddchi_r)
+        else:
+            self._fault('reference not finite')
+            chi_r, dchi_r, ddchi_r = self._ref_good
+        # wrench estimate
+        if F_e_hat is not None:
+            F = np.asarray(F_e_hat, dtype=float)
+            if F.shape == (6,) and np.isfinite(F).all():
+                self._F_good[:] = F
+            else:
+                self._fault('F_e_hat not finite')
+        # sigma in the task-space feedback (eq:xedot, eq:qdd_des)
+        self.q_fb[:] = self.q
+        self.dq_fb[:] = self.dq_hat
+        self.dq_quad_fb[:] = self.dq_quad
+        if self.cfg.sigma_mode == 'smoothed':
+            s = self.smoother
+            w = s.bandwidth
+            self.sigma_s[:] = s.step(self.q[SIGMA_IDX])        # y_k (state at t_k), rate in s.dout
+            self.q_fb[SIGMA_IDX] = self.sigma_s
+            self.dq_fb[SIGMA_IDX] = s.dout
+            self.dq_quad_fb[SIGMA_IDX] = s.dout
+            self.ddsigma[:] = w * w * (self.q[SIGMA_IDX] - self.sigma_s) - 2.0 * w * s.dout
+        else:
+            self.sigma_s[:] = self.q[SIGMA_IDX]
+            if ddsigma is None:
+                self.ddsigma[:] = 0.0
+            else:
+                dd = np.asarray(ddsigma, dtype=float)
+                self.ddsigma[:] = dd if (dd.shape == (2,) and np.isfinite(dd).all()) else 0.0
+        kin = self.kin
+        self.chi_e[:] = kin.end_effector(self.q_fb)                  # eq:pe, eq:Re_cpct
+        J_v = kin.velocity_jacobian(self.q_fb)                       # eq:vediv (q order)
+        try:
+            Q_inv = kin.Q_e_inv(self.chi_e)                          # eq:xedot
+        except ValueError:                                           # theta_e = +-90 deg (ZYX singular)
+            self._fault('end-effector Euler angles singular')
+            return self.ddzeta_des
+        self.dchi_e[:] = Q_inv @ (J_v @ self.dq_fb)
+        dchi_q = Q_inv @ (J_v @ self.dq_quad_fb)
+        dJ_v = kin.velocity_jacobian_dot(self.q_fb, self.dq_quad_fb)
+        self.law.step(chi_r, dchi_r, ddchi_r, self.chi_e, self.dchi_e, self._F_good)   # eq:xe_des
+        self.ddchi_des[:] = self.law.ddchi_des
+        out = self.t2j.solve(J_v, dJ_v, kin.Q_e(self.chi_e), kin.Q_e_dot(self.chi_e, dchi_q), self.dq_fb,
+                             self.ddchi_des, dchi_r, self.ddsigma, self.dq_quad_fb)       # eq:qdd_des
+        if np.isfinite(out).all():
+            self.ddzeta_des[:] = out
+        else:
+            self._fault('ddzeta_des not finite')
+        return self.ddzeta_des
+
+    # state vector: [q_last, dq_hat (vf), dq_quad (vf_quad), smoother y, dy]
+    def state_vector(self) -> np.ndarray:
+        return np.concatenate([self.q_last, self.dq_hat, self.dq_quad, self.smoother.state_vector()])
+
+    def set_state_vector(self, x: np.ndarray) -> None:
+        self.q_last[:] = x[0:8]
+        self.dq_hat[:] = x[8:16]
+        self.dq_quad[:] = x[16:24]
+        self.vf.reset(self.q_last, self.dq_hat)
+        self.vf_quad.reset(self.q_last, self.dq_quad)
+        self.smoother.set_state_vector(x[24:24 + self.smoother.state_size])
+        self._primed = True
+
+
+class DObStage:
+    """Both DObs, eq:sigmad, eq:K_sig and eq:ufinal:
+    ``step(q_meas, ddzeta_des) -> (u (6,), tau (8,), tau_dis_hat (8,))``.
+
+    Args:
+        cfg: :class:`ControllerConfig`.
+        input_map: ``quadmanip_model.input_map.InputMap`` (B, B6).
+        plant_inertia: diag M(q) (8,) of the real model at the nominal configuration, for the
+            eq:gi_gv start-up check (ValueError naming the axis when violated).
+        u_min, u_max: actuator limits (6,) (reporting only; nothing is clipped).
+        u_hover: the initial safe command (6,).
+
+    Outputs (arrays updated in place): ``u`` the command (never NaN); ``tau`` (8,) the generalized
+    force the actuators deliver for it, B(q) sat(u) (what eq:dyn_gen's right-hand side gets; the
+    estimator's regression target); ``tau_dis_hat`` (8,) in q order (x, y from the zeta DOb, theta,
+    phi from the sigma DOb); ``tau_cmd`` (8,) the DObs' own commands (x, y virtual). Also
+    ``sigma_r`` (eq:sigmad), ``sigma_r_filtered``, ``ddsigma_des`` (eq:K_sig).
+
+    Anti-windup: the DObs are told the generalized force actually delivered (B(q) sat(u) on the
+    axes z, psi, theta, phi, theta1, theta2; equal to their command when nothing saturates), so a
+    saturated actuator does not wind the observers up.
+    """
+
+    def __init__(self, cfg: ControllerConfig, input_map: Any, plant_inertia: Optional[np.ndarray],
+                 u_min: np.ndarray, u_max: np.ndarray, u_hover: np.ndarray) -> None:
+        self.cfg = cfg
+        self.dt = cfg.dt
+        self.input_map = input_map
+        Mz = None if plant_inertia is None else np.asarray(plant_inertia, dtype=float)[ZETA_IDX]
+        Ms = None if plant_inertia is None else np.asarray(plant_inertia, dtype=float)[SIGMA_IDX]
+        self.zeta_dob = DOb(cfg.Mn_zeta, cfg.g_zeta, cfg.gv, cfg.dt, Mz, ZETA_NAMES)
+        self.sigma_dob = DOb(cfg.Mn_sigma, cfg.g_sigma, cfg.gv, cfg.dt, Ms, SIGMA_NAMES)
+        self.sigma_ref = SigmaReference(cfg.min_thrust, cfg.max_tilt)
+        self.ref_filter = ReferenceFilter(cfg.reference_bandwidth, cfg.dt, 2)
+        self.pd = AttitudePD(cfg.kp, cfg.kd)
+        self.alloc = Allocator(input_map, u_min, u_max)
+        self.u_min = np.asarray(u_min, dtype=float).copy()
+        self.u_max = np.asarray(u_max, dtype=float).copy()
+        self.u_hover = np.asarray(u_hover, dtype=float).copy()
+        self.u = self.u_hover.copy()
+        self.u_safe = self.u_hover.copy()
+        self.tau = np.zeros(8)
+        self.tau_cmd = np.zeros(8)
+        self.tau_dis_hat = np.zeros(8)
+        self.q = np.zeros(8)
+        self.q_last = np.zeros(8)
+        self.dq_hat = np.zeros(8)
+        self._u_sat = np.zeros(6)
+        self.faults = 0
+        self.last_fault = ''
+        self._primed = False
+
+    @property
+    def sigma_r(self) -> np.ndarray:
+        return self.sigma_ref.sigma_r
+
+    @property
+    def sigma_r_filtered(self) -> np.ndarray:
+        return self.ref_filter.out
+
+    @property
+    def ddsigma_des(self) -> np.ndarray:
+        return self.pd.ddsigma_des
+
+    def reset(self, q0: np.ndarray, tau_dis0: Optional[np.ndarray] = None) -> None:
+        """Start at rest at q0 with the disturbance estimates tau_dis0 (8,) (e.g. G(q0) for hover)."""
+        q0 = np.asarray(q0, dtype=float)
+        d0 = np.zeros(8) if tau_dis0 is None else np.asarray(tau_dis0, dtype=float)
+        self.zeta_dob.reset(q0[ZETA_IDX], None, d0[ZETA_IDX])
+        self.sigma_dob.reset(q0[SIGMA_IDX], None, d0[SIGMA_IDX])
+        self.ref_filter.reset(q0[SIGMA_IDX])
+        self.q_last[:] = q0
+        self.dq_hat[:] = 0.0
+        self.u[:] = self.u_hover
+        self.u_safe[:] = self.u_hover
+        self.faults = 0
+        self.last_fault = ''
+        self._primed = True
+
+    def _fault(self, why: str) -> None:
+        self.faults += 1
+        self.last_fault = why
+
+    def _apply(self, u: np.ndarray) -> None:
+        """tau = B(q) sat(u); tell the DObs what is delivered (anti-windup)."""
+        np.clip(u, self.u_min, self.u_max, out=self._u_sat)
+        self.tau[:] = self.input_map.B(self.q) @ self._u_sat
+        zt = self.zeta_dob.tau.copy()
+        zt[2:6] = self.tau[[2, 3, 6, 7]]
+        self.zeta_dob.override_command(zt)
+        self.sigma_dob.override_command(self.tau[SIGMA_IDX])
+
+    def step(self, q_meas: np.ndarray, ddzeta_des: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One tick. Returns (u, tau, tau_dis_hat) (arrays updated in place)."""
+        if not self._primed:
+            self.reset(np.asarray(q_meas, dtype=float))
+        if _sanitize_q(q_meas, self.q_last, self.dq_hat, self.dt, self.q, self._primed):
+            self._fault('q_meas not finite')
+        q = self.q
+        self.q_last[:] = q
+        zeta = q[ZETA_IDX]
+        sigma = q[SIGMA_IDX]
+        dd = np.asarray(ddzeta_des, dtype=float)
+        dd_ok = dd.shape == (6,) and bool(np.isfinite(dd).all())
+        zd, sd = self.zeta_dob, self.sigma_dob
+        self.dq_hat[ZETA_IDX] = zd.observe(zeta)
+        dsig = sd.observe(sigma)
+        self.dq_hat[SIGMA_IDX] = dsig
+        if dd_ok:
+            tau_z = zd.command(dd)                                        # eq:tau (zeta)
+            sig_r = self.sigma_ref.step(tau_z, float(q[3]))               # eq:sigmad
+            sig_rf = self.ref_filter.step(sig_r)
+            dds = self.pd.step(sig_rf, sigma, dsig)                       # eq:K_sig
+            tau_s = sd.command(dds)                                       # eq:tau (sigma)
+            u = self.alloc.step(q, tau_z, tau_s)                          # eq:ufinal
+            if np.isfinite(u).all():
+                self.u[:] = u
+                self.u_safe[:] = u
+            else:
+                self._fault('u not finite (B6 singular or non-finite tau)')
+                self.u[:] = self.u_safe
+        else:
+            self._fault('ddzeta_des not finite')
+            zd.command(np.zeros(6))
+            sd.command(np.zeros(2))
+            self.u[:] = self.u_safe
+        self.tau_cmd[ZETA_IDX] = zd.tau
+        self.tau_cmd[SIGMA_IDX] = sd.tau
+        self._apply(self.u)
+        self.tau_dis_hat[ZETA_IDX] = zd.tau_dis_hat
+        self.tau_dis_hat[SIGMA_IDX] = sd.tau_dis_hat
+        return self.u, self.tau, self.tau_dis_hat
+
+    # state vector: [q_last, zeta DOb, sigma DOb, reference filter]
+    def state_vector(self) -> np.ndarray:
+        return np.concatenate([self.q_last, self.zeta_dob.state_vector(), self.sigma_dob.state_vector(),
+                               self.ref_filter.state_vector()])
+
+    def set_state_vector(self, x: np.ndarray) -> None:
+        self.q_last[:] = x[0:8]
+        i = 8
+        self.zeta_dob.set_state_vector(x[i:i + 24])
+        i += 24
+        self.sigma_dob.set_state_vector(x[i:i + 8])
+        i += 8
+        self.ref_filter.set_state_vector(x[i:i + self.ref_filter.state_size])
+        self.dq_hat[ZETA_IDX] = self.zeta_dob.dq_hat
+        self.dq_hat[SIGMA_IDX] = self.sigma_dob.dq_hat
+        self._primed = True
+
+
+class Controller:
+    """The whole cycle (ImpedanceStage then DObStage), as the in-process engine runs it.
+
+    Args:
+        params: ``quadmanip_model.params.Params``.
+        kinematics, input_map, dynamics: model objects (built from params.robot if None).
+        q_nominal: configuration for the eq:gi_gv check and the hover command (default: level hover
+            at the origin, arm hanging).
+        check_bandwidths: run the eq:gi_gv start-up check (ValueError naming the axis).
+        **overrides: :class:`ControllerConfig` fields to override (analysis, tests).
+    """
+
+    def __init__(self, params: Any, kinematics: Any = None, input_map: Any = None, dynamics: Any = None,
+                 q_nominal: Optional[np.ndarray] = None, check_bandwidths: bool = True, **overrides: Any) -> None:
+        from quadmanip_model.dynamics import Dynamics
+        from quadmanip_model.input_map import InputMap, hover_input
+        from quadmanip_model.kinematics import Kinematics
+        self.params = params
+        self.cfg = ControllerConfig.from_params(params, **overrides)
+        robot = params.robot
+        self.kin = kinematics if kinematics is not None else Kinematics(robot)
+        self.input_map = input_map if input_map is not None else InputMap(robot)
+        self.dynamics = dynamics if dynamics is not None else Dynamics(robot)
+        qn = np.zeros(8) if q_nominal is None else np.asarray(q_nominal, dtype=float)
+        self.plant_inertia = np.diag(self.dynamics.mass_matrix(qn)).copy()
+        tmax = np.asarray(robot.arm.torque_max, dtype=float)
+        u_min = np.r_[np.full(4, float(robot.rotors.thrust_min)), -tmax]
+        u_max = np.r_[np.full(4, float(robot.rotors.thrust_max)), tmax]
+        self.u_hover = hover_input(params, self.input_map)
+        self.impedance = ImpedanceStage(self.cfg, self.kin)
+        self.dob = DObStage(self.cfg, self.input_map, self.plant_inertia if check_bandwidths else None,
+                            u_min, u_max, self.u_hover)
+
+    def reset(self, q0: np.ndarray, ref0: Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]] = None) -> None:
+        """Start at rest at q0 with the DOb estimates initialised to the gravity G(q0) (hover)."""
+        q0 = np.asarray(q0, dtype=float)
+        G = self.dynamics.gravity(q0)
+        self.impedance.reset(q0, ref0)
+        self.dob.reset(q0, G)
+
+    def step(self, q_meas: np.ndarray, ref: Tuple[np.ndarray, np.ndarray, np.ndarray],
+             F_e_hat: Optional[np.ndarray] = None) -> np.ndarray:
+        """One control tick: u (6,) [N x4, N m x2] (array updated in place; copy to keep)."""
+        dds = self.dob.ddsigma_des if self.cfg.sigma_mode == 'measured' else None
+        ddzeta = self.impedance.step(q_meas, ref, F_e_hat, dds)
+        u, _, _ = self.dob.step(q_meas, ddzeta)
+        return u
+
+    @property
+    def faults(self) -> int:
+        return self.impedance.faults + self.dob.faults
+
+    def state_vector(self) -> np.ndarray:
+        return np.concatenate([self.impedance.state_vector(), self.dob.state_vector(),
+                               self.dob.ddsigma_des])
+
+    def set_state_vector(self, x: np.ndarray) -> None:
+        n1 = len(self.impedance.state_vector())
+        n2 = len(self.dob.state_vector())
+        self.impedance.set_state_vector(x[:n1])
+        self.dob.set_state_vector(x[n1:n1 + n2])
+        self.dob.pd.ddsigma_des[:] = x[n1 + n2:n1 + n2 + 2]
