@@ -8,7 +8,8 @@ import sys
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="quadmanip")
     sub = parser.add_subparsers(dest="command", required=True)
-    sub.add_parser("run", help="fly a scenario and record it")
+    from . import run_cmd
+    run_cmd.add_parser(sub)
     bag = sub.add_parser("bag", help="bag tools")
     bag_sub = bag.add_subparsers(dest="bag_command", required=True)
     repair_p = bag_sub.add_parser("repair", help="rebuild metadata.yaml from the .mcap files "
@@ -21,6 +22,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command == "bag":
         return bag_command(args)
+    if getattr(args, "func", None) is not None:
+        return args.func(args)
     print(f"quadmanip {args.command}: not implemented yet", file=sys.stderr)
     return 2
 

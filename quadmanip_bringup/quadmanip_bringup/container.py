@@ -1,0 +1,54 @@
+"""A node container process: hosts any subset of the quadmanip nodes in one process (as a ROS 2
+component container would), so that deployments differ only in how nodes are grouped.
+
+    python -m quadmanip_bringup.container plant impedance dob ftrls reference -- --ros-args ...
+
+Exit code: the plant's (0 when its scenario completes, 3 on a command timeout, 4 on a plant fault),
+2 for a bad configuration (message on stderr, no traceback).
+"""
+from __future__ import annotations
+
+import sys
+
+NODES = ("plant", "impedance", "dob", "ftrls", "reference")
+
+
+def factory(name: str):
+    if name == "plant":
+        from quadmanip_sim.plant_node import PlantNode
+        return lambda s: PlantNode(s)
+    if name == "impedance":
+        from quadmanip_control.impedance_node import ImpedanceNode
+        return lambda s: ImpedanceNode(s)
+    if name == "dob":
+        from quadmanip_control.dob_node import DObNode
+        return lambda s: DObNode(s)
+    if name == "ftrls":
+        from quadmanip_estimation.ftrls_node import FTRLSNode
+        return lambda s: FTRLSNode(s)
+    if name == "reference":
+        from quadmanip_control.reference_node import ReferenceNode
+        return lambda s: ReferenceNode(s)
+    raise ValueError(f"unknown node {name!r}; known: {', '.join(NODES)}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    names = []
+    while argv and argv[0] != "--ros-args" and argv[0] != "--":
+        names.append(argv.pop(0))
+    if argv and argv[0] == "--":
+        argv.pop(0)
+    from quadmanip_model.params import ParameterError
+    from quadmanip_ros.spin import run_nodes
+    try:
+        factories = [factory(n) for n in names]
+        print(f"CONTAINER_START {' '.join(names)}", flush=True)
+        return run_nodes(factories, args=["quadmanip_container", *argv])
+    except (ValueError, ParameterError) as exc:
+        print(f"quadmanip container ({' '.join(names)}): {exc}", file=sys.stderr, flush=True)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

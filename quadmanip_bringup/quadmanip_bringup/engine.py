@@ -1,0 +1,164 @@
+"""The in-process engine: the same cores, in the same order, as the ROS graph in lockstep, in one
+Python loop with no ROS transport (architecture guide, section 3). It is the reference the graph must
+reproduce bit for bit, and the fast path for sweeps.
+
+One tick k (t_k = k dt), exactly as the nodes do it:
+1. plant: measurement y_k (noisy), ground truth at t_k;
+2. reference: at k = 0 the generator is built from chi_e(y_0); ref_k = sample(t_k);
+3. impedance: y_k, ref_k, the estimate of tick k-1 (none at k = 0) -> ddzeta_des (eq:xe_des, eq:qdd_des);
+4. DOb: y_k, ddzeta_des -> u_k, tau, tau_dis_hat (eq:tau, eq:sigmad, eq:K_sig, eq:ufinal);
+5. FTRLS: y_k, tau, tau_dis_hat -> F_e_hat (eq:SPRLS_*), used at tick k+1;
+6. plant: apply u_k (zero-order hold), integrate to t_{k+1}.
+
+With a `BagWriter` it records the same topics, as the same CDR bytes (the messages are filled by
+`quadmanip_ros.convert`, the code the nodes use), with log time = the sim time t_k.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from quadmanip_control.controller import Controller
+from quadmanip_control.reference import reference_from_scenario
+from quadmanip_estimation.estimator import ContactEstimator
+from quadmanip_model.kinematics import SIGMA_IDX, ZETA_IDX
+from quadmanip_sim.plant import Plant
+
+from .scenario import Scenario
+
+STATUS_DAMPED = 4
+STATUS_HOLD = 1
+
+
+@dataclass
+class EngineResult:
+    ticks: int
+    wall_s: float
+    sim_s: float
+    counts: dict = field(default_factory=dict)
+    faults: dict = field(default_factory=dict)
+
+    @property
+    def real_time_factor(self) -> float:
+        return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+
+class Engine:
+    """Build every core from one `Scenario`; `run()` flies it."""
+
+    def __init__(self, scenario: Scenario, writer=None, record_truth: bool = True):
+        self.scenario = scenario
+        params = scenario.params
+        self.params = params
+        self.plant = Plant(params, scenario.section("plant"), np.random.default_rng(scenario.seed))
+        self.ctrl = Controller(params)
+        self.estimator = ContactEstimator(params)
+        self.dt = 1.0 / params.sensors.rate
+        self.dt_ns = int(round(1e9 / params.sensors.rate))
+        self.writer = writer
+        self.record_truth = record_truth
+        self._ref_scenario = {"reference": scenario.data.get("reference")} if scenario.data.get("reference") else {}
+        if writer is not None:
+            self._setup_recording()
+
+    # ------------------------------------------------------------------ recording
+    def _setup_recording(self):
+        from geometry_msgs.msg import WrenchStamped
+        from rclpy.serialization import serialize_message
+        from rosgraph_msgs.msg import Clock
+
+        from quadmanip_msgs.msg import (ActuatorCommand, DObOutput, EnvironmentEstimate, GroundTruth,
+                                        JointAccelCommand, Measurement, TaskReference)
+        from quadmanip_ros import topics
+
+        self._ser = serialize_message
+        self._msgs = {
+            "clock": Clock(), "meas": Measurement(), "truth": GroundTruth(), "wtrue": WrenchStamped(),
+            "ref": TaskReference(), "acc": JointAccelCommand(), "u": ActuatorCommand(), "dob": DObOutput(),
+            "west": WrenchStamped(), "env": EnvironmentEstimate()}
+        self._topic = {
+            "clock": topics.CLOCK, "meas": topics.MEASUREMENT, "truth": topics.GROUND_TRUTH,
+            "wtrue": topics.CONTACT_WRENCH_TRUE, "ref": topics.REFERENCE, "acc": topics.JOINT_ACCEL_CMD,
+            "u": topics.ACTUATOR_CMD, "dob": topics.DOB_OUTPUT, "west": topics.CONTACT_WRENCH_ESTIMATE,
+            "env": topics.ENVIRONMENT_ESTIMATE}
+        from .bagfile import DEFAULT_QOS, qos_yaml  # noqa: F401  (reliable, keep-last 1000)
+        for key, t in self._topic.items():
+            if key == "truth" and not self.record_truth:
+                continue
+            self.writer.add_topic(t.full(), t.type_name)
+
+    def _rec(self, key: str, msg, ns: int) -> None:
+        self.writer.write(self._topic[key].full(), self._ser(msg), ns)
+
+    # ------------------------------------------------------------------ the loop
+    def run(self, ticks: int | None = None, progress: Callable[[int, int, float], None] | None = None,
+            on_tick: Callable[[int, dict], None] | None = None) -> EngineResult:
+        from quadmanip_ros import convert  # message filling shared with the nodes (no rclpy.init needed)
+
+        n = self.scenario.ticks if ticks is None else int(ticks)
+        plant, ctrl, est = self.plant, self.ctrl, self.estimator
+        imp, dob = ctrl.impedance, ctrl.dob
+        rec = self.writer is not None
+        m = getattr(self, "_msgs", None)
+        F_prev = None
+        gen = None
+        ddq_des = np.zeros(8)
+        t0 = time.perf_counter()
+        last_progress = t0
+        for k in range(n):
+            ns = k * self.dt_ns
+            q_meas = plant.measure()
+            # 2. reference (the node samples k * dt with the same dt)
+            if k == 0:
+                gen = reference_from_scenario(ctrl.kin.end_effector(q_meas), self._ref_scenario)
+            chi_r, dchi_r, ddchi_r = gen.sample(k * self.dt)
+            # 3. impedance
+            if k == 0:
+                imp.reset(q_meas)
+            sing = imp.singular_count
+            dd = imp.step(q_meas, (chi_r, dchi_r, ddchi_r), F_prev)
+            acc_status = STATUS_DAMPED if imp.singular_count != sing else 0
+            # 4. DOb
+            if k == 0:
+                dob.reset(q_meas, ctrl.dynamics.gravity(q_meas))
+            faults = dob.faults
+            u, tau, tau_dis = dob.step(q_meas, dd)
+            u_status = STATUS_HOLD if dob.faults != faults else 0
+            # 5. FTRLS
+            F = est.step(q_meas, tau, tau_dis)
+            if rec:
+                tr = plant.truth()
+                self._rec("clock", convert.clock(m["clock"], ns), ns)
+                self._rec("meas", convert.measurement(m["meas"], k, ns, q_meas), ns)
+                if self.record_truth:
+                    self._rec("truth", convert.ground_truth(m["truth"], k, ns, tr), ns)
+                self._rec("wtrue", convert.wrench(m["wtrue"], ns, tr.F_e), ns)
+                self._rec("ref", convert.reference(m["ref"], k, ns, chi_r, dchi_r, ddchi_r), ns)
+                self._rec("acc", convert.joint_accel(m["acc"], k, ns, dd, imp.ddchi_des, 0.0, acc_status), ns)
+                self._rec("u", convert.actuator(m["u"], k, ns, u, u_status), ns)
+                ddq_des[ZETA_IDX] = dd
+                ddq_des[SIGMA_IDX] = dob.ddsigma_des
+                self._rec("dob", convert.dob_output(m["dob"], k, ns, tau, tau_dis, ddq_des, dob.sigma_r, u_status), ns)
+                self._rec("west", convert.wrench(m["west"], ns, F), ns)
+                self._rec("env", convert.environment(m["env"], k, ns, F, est.stiffness, est.damping, est.wind,
+                                                     est.forgetting_factor, est.residual_norm, est.skipped,
+                                                     0 if est.accepted else 1), ns)
+            if on_tick is not None:
+                on_tick(k, {"q_meas": q_meas, "u": u, "F_e_hat": F, "ddzeta_des": dd})
+            F_prev = F
+            # 6. plant
+            plant.step(u)
+            if progress is not None:
+                now = time.perf_counter()
+                if now - last_progress >= 1.0 or k == n - 1:
+                    last_progress = now
+                    progress(k + 1, n, now - t0)
+        wall = time.perf_counter() - t0
+        return EngineResult(ticks=n, wall_s=wall, sim_s=n * self.dt,
+                            counts=(self.writer.counts() if rec else {}),
+                            faults={"impedance": imp.faults, "dob": dob.faults, "estimator_skipped": est.skipped,
+                                    "singular": imp.singular_count,
+                                    "clip_counts": [int(c) for c in plant.clip_counts]})

@@ -1,0 +1,101 @@
+"""`quadmanip run`: fly a scenario, record it, report it."""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import pathlib
+import sys
+import time
+
+from .scenario import ScenarioError, available, load
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("run", help="fly a scenario through the ROS graph (or the in-process engine), record and report it",
+                       description="Fly a scenario (default: the paper's experiment) with every block a separate rclpy "
+                                   "node, record every topic to a rosbag2 MCAP bag and write its report.")
+    p.add_argument("--scenario", default="paper", help=f"scenario name ({', '.join(available())}) or YAML file")
+    p.add_argument("--duration", type=float, help="override the scenario duration [s]")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--engine", choices=("ros", "inprocess"), default="ros")
+    p.add_argument("--deploy", choices=("aircraft", "processes", "single"), default="aircraft",
+                   help="how the nodes are grouped into processes (ros engine)")
+    p.add_argument("--seed", type=int, help="override the noise seed")
+    p.add_argument("--out", type=pathlib.Path, help="bag directory (default bags/<scenario>-<UTC time>/)")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario or parameter key (repeatable), e.g. --set control.attitude.kp=[400,400]")
+    p.add_argument("--no-report", action="store_true", help="skip the report")
+    p.set_defaults(func=run)
+
+
+def _progress_engine(k: int, n: int, wall: float) -> None:
+    sim = k / 1000.0
+    print(f"\r  sim {sim:7.2f} s / {n / 1000.0:.1f} s   real-time factor {sim / max(wall, 1e-9):5.2f}x",
+          end="" if k < n else "\n", file=sys.stderr, flush=True)
+
+
+def run(args) -> int:
+    sets = list(args.sets)
+    if args.duration is not None:
+        sets.append(f"duration={args.duration}")
+    if args.seed is not None:
+        sets.append(f"seed={args.seed}")
+    try:
+        scenario = load(args.scenario, sets)
+    except ScenarioError as exc:
+        print(f"quadmanip run: {exc}", file=sys.stderr)
+        return 2
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    out = args.out or pathlib.Path("bags") / f"{scenario.name}-{stamp}"
+    print(f"quadmanip run: scenario {scenario.name!r}, {scenario.duration:g} s, seed {scenario.seed}, "
+          f"engine {args.engine}, clock {args.clock}" + (f", deploy {args.deploy}" if args.engine == "ros" else "")
+          + f" -> {out}", file=sys.stderr)
+    t0 = time.monotonic()
+    if args.engine == "inprocess":
+        if args.clock != "lockstep":
+            print("quadmanip run: the in-process engine runs in lockstep only", file=sys.stderr)
+            return 2
+        from .bagfile import BagError, BagWriter
+        from .engine import Engine
+        try:
+            writer = BagWriter(out, custom_data={"quadmanip.engine": "inprocess", "quadmanip.scenario": scenario.name})
+        except BagError as exc:
+            print(f"quadmanip run: {exc}", file=sys.stderr)
+            return 2
+        scenario.write(out)
+        try:
+            result = Engine(scenario, writer).run(progress=_progress_engine)
+        finally:
+            writer.close()
+        info = {"engine": "inprocess", "wall_s": result.wall_s, "real_time_factor": result.real_time_factor,
+                "faults": result.faults, "counts": result.counts}
+    else:
+        from .runner import RunError, run_ros
+        def prog(wall):
+            print(f"\r  running {wall:6.1f} s wall", end="", file=sys.stderr, flush=True)
+        try:
+            res = run_ros(scenario, out, deploy=args.deploy, clock=args.clock, progress=prog)
+        except RunError as exc:
+            print(f"\nquadmanip run: FAILED: {exc}", file=sys.stderr)
+            return 1
+        print("", file=sys.stderr)
+        info = {"engine": "ros", "deploy": args.deploy, "clock": args.clock, "wall_s": res["wall_s"],
+                "real_time_factor": scenario.duration / res["wall_s"], "recorder": res["recorder"],
+                "domain_id": res["domain_id"]}
+    info.update(scenario=scenario.name, duration=scenario.duration, seed=scenario.seed, sets=sets)
+    (out / "run.json").write_text(json.dumps(info, indent=2))
+    print(f"quadmanip run: done in {time.monotonic() - t0:.1f} s (real-time factor {info['real_time_factor']:.2f}x); "
+          f"bag: {out}", file=sys.stderr)
+    if not args.no_report:
+        try:
+            from .report import write_report
+        except ImportError:
+            print("quadmanip run: report module not available", file=sys.stderr)
+            return 0
+        metrics = write_report(out)
+        print(f"quadmanip run: report: {out / 'report' / 'summary.md'}", file=sys.stderr)
+        verdict = metrics.get("verdict") if isinstance(metrics, dict) else None
+        if verdict:
+            print(f"quadmanip run: {verdict}", file=sys.stderr)
+    return 0

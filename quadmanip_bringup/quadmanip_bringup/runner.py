@@ -1,0 +1,149 @@
+"""Runners: the ROS graph (nodes in processes per a deployment) and the in-process engine.
+
+ROS graph, lockstep: the runner leases a private DDS domain (localhost discovery), writes the run's
+`params.yaml` and `scenario.yaml` into the bag directory, starts the recorder, then the node
+processes of the deployment, shows progress (sim time from the bag, real-time factor), waits for the
+plant to end the scenario, stops the others with SIGINT (the recorder finalises the bag), and
+reports any failure with the node's log and a non-zero exit.
+"""
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+
+from quadmanip_ros import topics as T
+
+from .isolation import acquire_domain
+from .scenario import Scenario
+
+DEPLOYMENTS = {
+    "aircraft": [["plant"], ["impedance", "dob", "ftrls", "reference"]],
+    "processes": [["plant"], ["impedance"], ["dob"], ["ftrls"], ["reference"]],
+    "single": [["plant", "impedance", "dob", "ftrls", "reference"]],
+}
+RECORDED = (T.CLOCK, T.MEASUREMENT, T.GROUND_TRUTH, T.CONTACT_WRENCH_TRUE, T.REFERENCE, T.JOINT_ACCEL_CMD,
+            T.ACTUATOR_CMD, T.DOB_OUTPUT, T.CONTACT_WRENCH_ESTIMATE, T.ENVIRONMENT_ESTIMATE, T.DIAGNOSTICS)
+# subscribers of sim/measurement: impedance, dob, ftrls, reference, recorder
+MEASUREMENT_SUBSCRIBERS = 5
+
+
+class RunError(RuntimeError):
+    pass
+
+
+@dataclass
+class Proc:
+    name: str
+    popen: subprocess.Popen
+    log: pathlib.Path
+
+
+def _start(name: str, cmd: list[str], env: dict, logdir: pathlib.Path) -> Proc:
+    log = logdir / f"{name}.log"
+    f = open(log, "w")
+    p = subprocess.Popen(cmd, env=env, stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
+    return Proc(name, p, log)
+
+
+def _stop(proc: Proc, sig=signal.SIGINT, timeout: float = 20.0) -> int:
+    if proc.popen.poll() is None:
+        try:
+            os.killpg(proc.popen.pid, sig)
+        except ProcessLookupError:
+            pass
+        try:
+            proc.popen.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.popen.pid, signal.SIGKILL)
+            proc.popen.wait(timeout=10)
+    return proc.popen.returncode
+
+
+def _tail(path: pathlib.Path, n: int = 25) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-n:])
+    except OSError:
+        return "(no log)"
+
+
+def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clock: str = "lockstep",
+            record: bool = True, progress=None, command_timeout: float = 5.0) -> dict:
+    if deploy not in DEPLOYMENTS:
+        raise RunError(f"unknown deployment {deploy!r}; choose from {', '.join(DEPLOYMENTS)}")
+    import shutil
+    import tempfile
+    if out.exists() and any(out.iterdir()):
+        raise RunError(f"output directory {out} exists and is not empty; a run never overwrites a bag")
+    logdir = pathlib.Path(tempfile.mkdtemp(prefix="quadmanip-logs-"))
+    params_path = scen_path = None
+    lease = acquire_domain()
+    env = lease.env()
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    def ros_args():
+        return ["--ros-args", "--params-file", str(params_path),
+                "-p", f"scenario_file:={scen_path}", "-p", f"clock:={clock}",
+                "-p", f"duration:={scenario.duration}", "-p", f"seed:={scenario.seed}",
+                "-p", f"command_timeout:={command_timeout}",
+                "-p", f"wait_for_subscribers:={MEASUREMENT_SUBSCRIBERS if record else MEASUREMENT_SUBSCRIBERS - 1}"]
+    procs: list[Proc] = []
+    t_start = time.monotonic()
+    try:
+        if record:
+            rec_topics = [f"{t.full()}:{t.type_name}" for t in RECORDED]
+            rec_cmd = [sys.executable, "-m", "quadmanip_bringup.recorder_node", "--ros-args",
+                       "-p", f"output:={out}", "-p", "topics:=[" + ",".join(f"'{t}'" for t in rec_topics) + "]"]
+            rec = _start("recorder", rec_cmd, env, logdir)
+            procs.append(rec)
+            deadline = time.monotonic() + 60
+            while "RECORDER_READY" not in rec.log.read_text(errors="replace"):
+                if rec.popen.poll() is not None or time.monotonic() > deadline:
+                    raise RunError(f"recorder failed to start:\n{_tail(rec.log)}")
+                time.sleep(0.05)
+        params_path, scen_path = scenario.write(out)
+        plant_proc = None
+        for group in DEPLOYMENTS[deploy]:
+            name = "+".join(group)
+            cmd = [sys.executable, "-m", "quadmanip_bringup.container", *group, "--", *ros_args()]
+            p = _start(name, cmd, env, logdir)
+            procs.append(p)
+            if "plant" in group:
+                plant_proc = p
+        # wait for the plant to finish the scenario; watch every process
+        last = time.monotonic()
+        while plant_proc.popen.poll() is None:
+            for p in procs:
+                if p is not plant_proc and p.popen.poll() is not None:
+                    raise RunError(f"node process '{p.name}' exited with code {p.popen.returncode}:\n{_tail(p.log)}")
+            time.sleep(0.1)
+            if progress is not None and time.monotonic() - last >= 1.0:
+                last = time.monotonic()
+                progress(time.monotonic() - t_start)
+        code = plant_proc.popen.returncode
+        if code != 0:
+            raise RunError(f"plant exited with code {code}:\n{_tail(plant_proc.log)}")
+        wall = time.monotonic() - t_start
+        for p in procs:
+            if p is not plant_proc and p.name != "recorder":
+                _stop(p)
+        summary = {}
+        if record:
+            time.sleep(0.3)  # let the last messages reach the recorder
+            rc = _stop(procs[0], timeout=60)
+            for line in procs[0].log.read_text(errors="replace").splitlines():
+                if line.startswith("RECORDER_SUMMARY "):
+                    summary = json.loads(line.split(" ", 1)[1])
+            if rc != 0 or not summary:
+                raise RunError(f"recorder failed (exit {rc}):\n{_tail(procs[0].log)}")
+        return {"wall_s": wall, "recorder": summary, "domain_id": lease.domain_id, "bag": str(out)}
+    finally:
+        for p in procs:
+            _stop(p, signal.SIGINT, timeout=10)
+        lease.release()
+        out.mkdir(parents=True, exist_ok=True)
+        shutil.move(str(logdir), str(out / "logs"))
