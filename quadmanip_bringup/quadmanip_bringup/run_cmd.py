@@ -29,10 +29,18 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
+_last_line = [0.0]
+
+
 def _progress_engine(k: int, n: int, wall: float) -> None:
+    """One updating line on a terminal; a line every 5 s of wall time in a log."""
     sim = k / 1000.0
-    print(f"\r  sim {sim:7.2f} s / {n / 1000.0:.1f} s   real-time factor {sim / max(wall, 1e-9):5.2f}x",
-          end="" if k < n else "\n", file=sys.stderr, flush=True)
+    text = f"  sim {sim:7.2f} s / {n / 1000.0:.1f} s   real-time factor {sim / max(wall, 1e-9):5.2f}x"
+    if sys.stderr.isatty():
+        print("\r" + text, end="" if k < n else "\n", file=sys.stderr, flush=True)
+    elif k == n or wall - _last_line[0] >= 5.0:
+        _last_line[0] = wall
+        print(text, file=sys.stderr, flush=True)
 
 
 def run(args) -> int:
@@ -73,7 +81,11 @@ def run(args) -> int:
     else:
         from .runner import RunError, run_ros
         def prog(wall):
-            print(f"\r  running {wall:6.1f} s wall", end="", file=sys.stderr, flush=True)
+            if sys.stderr.isatty():
+                print(f"\r  running {wall:6.1f} s wall", end="", file=sys.stderr, flush=True)
+            elif wall - _last_line[0] >= 5.0:
+                _last_line[0] = wall
+                print(f"  running {wall:6.1f} s wall", file=sys.stderr, flush=True)
         try:
             res = run_ros(scenario, out, deploy=args.deploy, clock=args.clock, progress=prog)
         except RunError as exc:
