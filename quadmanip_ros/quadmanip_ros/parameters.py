@@ -69,8 +69,9 @@ class DeclaredParams:
                     to_value=row.hi if row.hi is not None else 1e300, step=0.0)]
             try:
                 node.declare_parameter(key, ros_value, desc)
-            except Exception as exc:  # wrong type in the user's params file
-                raise ParameterError(f"parameter {key!r}: {exc}") from exc
+            except Exception as exc:  # wrong type or out of range in the user's params file / -p
+                allowed = row.allowed if row else "see the parameter file"
+                raise ParameterError(f"parameter {key!r} {allowed}; refused: {exc}") from None
             self._keys.append(key)
         # Keys the file does not have but the node was told about (e.g. node-specific settings).
         for key, value in (extra or {}).items():
