@@ -147,7 +147,7 @@ class Engine:
                                                      est.forgetting_factor, est.residual_norm, est.skipped,
                                                      0 if est.accepted else 1), ns)
             if on_tick is not None:
-                on_tick(k, {"q_meas": q_meas, "u": u, "F_e_hat": F, "ddzeta_des": dd})
+                on_tick(k, {"q_meas": q_meas, "u": u, "F_e_hat": F, "ddzeta_des": dd, "chi_r": chi_r})
             F_prev = F
             # 6. plant
             plant.step(u)

@@ -55,7 +55,9 @@ def run(args) -> int:
         print(f"quadmanip run: {exc}", file=sys.stderr)
         return 2
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-    out = args.out or pathlib.Path("bags") / f"{scenario.name}-{stamp}"
+    import os
+    root = pathlib.Path(os.environ.get("QUADMANIP_ROOT", "."))
+    out = args.out or root / "bags" / f"{scenario.name}-{stamp}"
     print(f"quadmanip run: scenario {scenario.name!r}, {scenario.duration:g} s, seed {scenario.seed}, "
           f"engine {args.engine}, clock {args.clock}" + (f", deploy {args.deploy}" if args.engine == "ros" else "")
           + f" -> {out}", file=sys.stderr)
