@@ -89,7 +89,8 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
         return ["--ros-args", "--params-file", str(params_path),
                 "-p", f"scenario_file:={scen_path}", "-p", f"clock:={clock}",
                 "-p", f"duration:={scenario.duration}", "-p", f"seed:={scenario.seed}",
-                "-p", f"command_timeout:={command_timeout}",
+                "-p", f"command_timeout:={command_timeout}", "-p", "wait_for_graph:=true",
+                "-p", f"graph_recorder:={'true' if record else 'false'}", "-p", "exit_on_complete:=false",
                 "-p", f"wait_for_subscribers:={MEASUREMENT_SUBSCRIBERS if record else MEASUREMENT_SUBSCRIBERS - 1}"]
     procs: list[Proc] = []
     t_start = time.monotonic()
@@ -116,7 +117,7 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
                 plant_proc = p
         # wait for the plant to finish the scenario; watch every process
         last = time.monotonic()
-        while plant_proc.popen.poll() is None:
+        while plant_proc.popen.poll() is None and "SCENARIO_COMPLETE" not in plant_proc.log.read_text(errors="replace"):
             for p in procs:
                 if p is not plant_proc and p.popen.poll() is not None:
                     raise RunError(f"node process '{p.name}' exited with code {p.popen.returncode}:\n{_tail(p.log)}")
@@ -124,22 +125,32 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
             if progress is not None and time.monotonic() - last >= 1.0:
                 last = time.monotonic()
                 progress(time.monotonic() - t_start)
-        code = plant_proc.popen.returncode
-        if code != 0:
+        code = plant_proc.popen.poll()
+        if code is not None and code != 0:
             raise RunError(f"plant exited with code {code}:\n{_tail(plant_proc.log)}")
         wall = time.monotonic() - t_start
-        for p in procs:
-            if p is not plant_proc and p.name != "recorder":
-                _stop(p)
         summary = {}
         if record:
-            time.sleep(0.3)  # let the last messages reach the recorder
+            # stop the recorder first, while every writer is still alive to deliver what is in flight
             rc = _stop(procs[0], timeout=60)
             for line in procs[0].log.read_text(errors="replace").splitlines():
                 if line.startswith("RECORDER_SUMMARY "):
                     summary = json.loads(line.split(" ", 1)[1])
             if rc != 0 or not summary:
                 raise RunError(f"recorder failed (exit {rc}):\n{_tail(procs[0].log)}")
+            if clock == "lockstep":
+                # nothing lost: in lockstep every 1 kHz topic carries exactly one message per tick
+                received = summary.get("received", {})
+                written = summary.get("written", {})
+                lost = {t.full(): scenario.ticks - int(written.get(t.full(), 0))
+                        for t in RECORDED if t.rate_hz >= 1000.0}
+                lost = {k: v for k, v in lost.items() if v != 0}
+                if lost or received != written:
+                    raise RunError(f"the bag is incomplete: messages missing per topic {lost} "
+                                   f"(received {received}, written {written})")
+        for p in procs:
+            if p.name != "recorder":
+                _stop(p)
         return {"wall_s": wall, "recorder": summary, "domain_id": lease.domain_id, "bag": str(out)}
     finally:
         for p in procs:

@@ -1,5 +1,5 @@
-"""Lockstep determinism: for the same seed, the ROS graph (aircraft deployment, separate processes) and
-the in-process engine produce bit-identical message sequences on every loop topic.
+"""Lockstep determinism: for the same seed, the ROS graph in each deployment (aircraft, processes,
+single) and the in-process engine produce bit-identical message sequences on every loop topic.
 
 Compared on the decoded values (every float64 bit pattern, every integer, every string), not on the
 CDR bytes: rclpy's serializer leaves alignment padding uninitialised, so two equal messages can differ
@@ -41,14 +41,21 @@ def _sequences(bag):
     return out
 
 
-def test_ros_graph_reproduces_inprocess_engine(tmp_path):
+@pytest.fixture(scope="module")
+def inprocess(tmp_path_factory):
     scenario = load("paper", [f"duration={DURATION}"])
-    ip = tmp_path / "inprocess"
+    ip = tmp_path_factory.mktemp("inprocess") / "bag"
     with BagWriter(ip) as w:
         Engine(scenario, w).run()
+    return scenario, _sequences(ip)
+
+
+@pytest.mark.parametrize("deploy", ["aircraft", "processes", "single"])
+def test_ros_graph_reproduces_inprocess_engine(tmp_path, inprocess, deploy):
+    scenario, a = inprocess
     ros = tmp_path / "ros"
-    res = run_ros(scenario, ros, deploy="aircraft")
-    a, b = _sequences(ip), _sequences(ros)
+    res = run_ros(scenario, ros, deploy=deploy)
+    b = _sequences(ros)
     ticks = int(round(DURATION * 1000))
     loop_topics = [t for t in a if t != "/diagnostics"]
     assert len(loop_topics) == 10

@@ -46,7 +46,9 @@ class PlantNode(Node):
         self._stopper = stopper
         self.decl = DeclaredParams(self, ["robot", "environment", "wind", "sensors"], extra={
             "scenario_file": "", "clock": "lockstep", "duration": 30.0, "seed": 1,
-            "command_timeout": 2.0, "wait_for_subscribers": 1, "start_timeout": 60.0})
+            "command_timeout": 2.0, "wait_for_subscribers": 1, "start_timeout": 60.0,
+            "wait_for_graph": False, "graph_recorder": False, "graph_settle": 0.5,
+            "exit_on_complete": True})
         v = self.decl.value
         self.clock_mode = v("clock")
         if self.clock_mode not in ("lockstep", "realtime"):
@@ -72,6 +74,7 @@ class PlantNode(Node):
         self.counters = {"ticks": 0, "commands": 0, "late_commands": 0, "missing_commands": 0,
                          "rejected_commands": 0, "command_timeouts": 0}
         self._started = False
+        self._ready_since = None
         self._waiting_since = None
         self._u = np.zeros(6)
         self._latest_cmd_tick = -1
@@ -83,8 +86,33 @@ class PlantNode(Node):
 
     # ------------------------------------------------------------------ lockstep + realtime
     def _graph_ready(self) -> bool:
-        return (self.pub_meas.get_subscription_count() >= self._wait_subs
-                and self.sub_cmd.get_publisher_count() >= 1)
+        """Lockstep start-up barrier. A message published before its reader is matched is lost (volatile
+        QoS), which would stop the lockstep chain. So tick 0 waits until the measurement has its
+        subscribers and the command its publisher, and (``wait_for_graph``) until every link of the
+        loop is visible in the graph (with the recorder, one more reader each), then ``graph_settle``
+        seconds more so that the other participants' matching completes too."""
+        if not (self.pub_meas.get_subscription_count() >= self._wait_subs
+                and self.sub_cmd.get_publisher_count() >= 1):
+            self._ready_since = None
+            return False
+        if self.decl.value("wait_for_graph"):
+            extra = 1 if self.decl.value("graph_recorder") else 0
+            ns = topics.NAMESPACE
+            for t, subs in ((topics.REFERENCE, 1), (topics.JOINT_ACCEL_CMD, 1), (topics.ACTUATOR_CMD, 1),
+                            (topics.DOB_OUTPUT, 1), (topics.ENVIRONMENT_ESTIMATE, 1),
+                            (topics.CONTACT_WRENCH_ESTIMATE, 0)):
+                name = t.full(ns)
+                if self.count_publishers(name) < 1 or self.count_subscribers(name) < subs + extra:
+                    self._ready_since = None
+                    return False
+            if extra and any(self.count_subscribers(t.full(ns)) < 1 for t in
+                             (topics.CLOCK, topics.GROUND_TRUTH, topics.CONTACT_WRENCH_TRUE)):
+                self._ready_since = None
+                return False
+        now = time.monotonic()
+        if self._ready_since is None:
+            self._ready_since = now
+        return now - self._ready_since >= float(self.decl.value("graph_settle"))
 
     def _poll_timer(self) -> None:
         now = time.monotonic()
@@ -161,7 +189,11 @@ class PlantNode(Node):
         self._waiting_since = None
         self.get_logger().info(f"scenario complete: {self.plant.tick} ticks; {self.counters}")
         self._publish_diagnostics()
-        self._stopper.stop("scenario complete", 0)
+        print("SCENARIO_COMPLETE", flush=True)
+        # A runner that records keeps the plant alive (exit_on_complete false) until the recorder has
+        # taken everything: a reliable writer that is destroyed drops what it has not yet delivered.
+        if self.decl.value("exit_on_complete"):
+            self._stopper.stop("scenario complete", 0)
 
     def _publish_tick(self) -> None:
         p = self.plant
