@@ -146,6 +146,7 @@ class Recorder(Node):
         self.received: dict[str, int] = {}
         self._pending: list[tuple[str, bytes, int, int]] = []
         self._topic_subs: dict[str, Any] = {}
+        self._topic_cls: dict[str, type] = {}
         self.failed: str | None = None
         self._discover = not topics
         self._last_discovery = -1e9
@@ -205,7 +206,26 @@ class Recorder(Node):
 
         sub = self.create_subscription(cls, name, on_message, qos, raw=True)
         self._topic_subs[name] = sub
+        self._topic_cls[name] = cls
         self.get_logger().info(f"recording {name} [{type_name}]")
+
+    def take_queued(self, name: str) -> int:
+        """Take up to ``take_batch`` messages queued for topic ``name`` straight from its subscription
+        (raw CDR and message info, exactly what the callback records); returns how many."""
+        sub, cls = self._topic_subs[name], self._topic_cls[name]
+        clock_now = self.get_clock().now
+        pending = self._pending
+        n = 0
+        with sub.handle:
+            while n < self.take_batch:
+                taken = sub.handle.take_message(cls, True)
+                if taken is None:
+                    break
+                now = clock_now().nanoseconds
+                pending.append((name, taken[0], now, taken[1].get("source_timestamp") or now))
+                n += 1
+        self.received[name] += n
+        return n
 
     def _discover_topics(self) -> None:
         self._last_discovery = time.monotonic()
@@ -281,6 +301,56 @@ def drain(executor: Executor, recorder: Recorder, idle_s: float = 0.2, limit_s: 
             total, last_change = now_total, time.monotonic()
 
 
+def spin_until_stopped(executor: Executor, recorder: Recorder, stop: dict, period_s: float = 0.05) -> None:
+    """The recorder's loop until a signal (``stop``) or a write failure.
+
+    The subscriptions are waited on directly, on one rcl wait set (rclpy's own primitive), and each
+    ready one is emptied with :meth:`Recorder.take_queued`: a SingleThreadedExecutor ``spin_once``
+    rebuilds its wait set in Python from every entity of the node (subscriptions, timers, parameter
+    services, QoS event handlers) on each call, ~0.5 ms here, which at 10 topics x 1 kHz made the
+    recorder the busiest process of a lockstep run. Every ``period_s`` (and when the subscriptions
+    change) the executor gets one non-blocking turn for the timer (batch write, chunk flush, topic
+    discovery), parameter services and the clock. The loop returns to Python at least every
+    ``period_s``, so signal handlers run. Falls back to ``executor.spin_once`` if this rclpy has no
+    such wait set."""
+    try:
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+        _rclpy.WaitSet
+    except (ImportError, AttributeError):  # pragma: no cover - other rclpy versions
+        while "signal" not in stop and recorder.failed is None:
+            executor.spin_once(timeout_sec=0.1)
+        return
+    from contextlib import ExitStack
+
+    timeout_ns = int(period_s * 1e9)
+    next_turn = 0.0
+    while "signal" not in stop and recorder.failed is None:
+        subs = [(name, sub) for name, sub in recorder._topic_subs.items() if sub is not None]
+        if not subs:                  # nothing to wait on yet (discovery mode): the executor's turn
+            executor.spin_once(timeout_sec=period_s)
+            continue
+        with ExitStack() as handles:
+            for _, sub in subs:
+                handles.enter_context(sub.handle)
+            handles.enter_context(recorder.context.handle)
+            wait_set = _rclpy.WaitSet(len(subs), 0, 0, 0, 0, 0, recorder.context.handle)
+            n_subs = len(recorder._topic_subs)
+            while "signal" not in stop and recorder.failed is None and len(recorder._topic_subs) == n_subs:
+                wait_set.clear_entities()
+                for _, sub in subs:
+                    wait_set.add_subscription(sub.handle)
+                wait_set.wait(timeout_ns)
+                ready = wait_set.get_ready_entities("subscription")
+                if ready:
+                    for name, sub in subs:
+                        if sub.handle.pointer in ready:
+                            recorder.take_queued(name)
+                now = time.monotonic()
+                if now >= next_turn:
+                    next_turn = now + period_s
+                    executor.spin_once(timeout_sec=0)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv if argv is None else argv)
     # rclpy's own handlers would shut the context down before the last messages are taken; ours only
@@ -303,12 +373,12 @@ def main(argv: list[str] | None = None) -> int:
         print("RECORDER_READY " + json.dumps({"bag": str(recorder.writer.directory),
                                               "topics": sorted(recorder.received)}), flush=True)
         try:
-            # spin_once in a Python loop: Python runs signal handlers only between bytecodes of the
-            # main thread, so the loop returns to Python at least every 0.1 s (and the 20 Hz timer
-            # wakes the wait). rclpy.experimental.EventsExecutor is not used: with raw subscriptions
-            # its spin_once raises SystemError, and its spin() never returns to Python for signals.
-            while "signal" not in stop and recorder.failed is None:
-                executor.spin_once(timeout_sec=0.1)
+            # a loop in Python: Python runs signal handlers only between bytecodes of the main
+            # thread, so the loop returns to Python at least every 0.05 s (spin_until_stopped).
+            # rclpy.experimental.EventsExecutor is not used: its spin_once raises SystemError for
+            # these raw subscriptions whose callback takes the message info, and its spin() never
+            # returns to Python for signals.
+            spin_until_stopped(executor, recorder, stop)
             drain(executor, recorder)
         finally:
             summary = recorder.close()

@@ -12,6 +12,7 @@ from __future__ import annotations
 from typing import Any, Optional
 
 import numpy as np
+from scipy.linalg import lapack as _lapack
 
 __all__ = ['allocate', 'Allocator', 'stack_b6_rhs']
 
@@ -59,12 +60,19 @@ class Allocator:
         self.saturated = np.zeros(6, dtype=bool)
         self.singular_count = 0
 
-    def step(self, q: np.ndarray, tau_zeta: np.ndarray, tau_sigma: np.ndarray) -> np.ndarray:
-        """u (6,) (array updated in place; non-finite if B_6 is singular)."""
+    def step(self, q: np.ndarray, tau_zeta: np.ndarray, tau_sigma: np.ndarray,
+             B6: Optional[np.ndarray] = None) -> np.ndarray:
+        """u (6,) (array updated in place; non-finite if B_6 is singular). ``B6``: B_6(q) if the
+        caller has it already (``InputMap.B(q)[2:8]``), else it is evaluated here."""
         stack_b6_rhs(tau_zeta, tau_sigma, self._rhs)
-        try:
-            self.u[:] = np.linalg.solve(self.input_map.B6(q), self._rhs)
-        except np.linalg.LinAlgError:
+        if B6 is None:
+            B6 = self.input_map.B6(q)
+        # LAPACK dgesv (LU with partial pivoting, what np.linalg.solve runs) without numpy's
+        # per-call wrapper; info > 0: exactly singular (np.linalg.solve: LinAlgError)
+        _, _, x, info = _lapack.dgesv(B6, self._rhs)
+        if info == 0:
+            self.u[:] = x
+        else:
             self.singular_count += 1
             self.u[:] = np.nan
             self.saturated[:] = False

@@ -131,6 +131,7 @@ class ReferenceFilter:
             E = sla.expm(big)
             self._A = E[:2, :2]
             self._B = E[:2, 2]
+            self._coef = (*self._A.ravel().tolist(), *self._B.tolist())   # a00, a01, a10, a11, b0, b1
 
     def reset(self, y0: np.ndarray) -> None:
         self.y[:] = y0
@@ -142,12 +143,17 @@ class ReferenceFilter:
         if not self.enabled:
             self.out[:] = x
             return self.out
-        self.out[:] = self.y
-        self.dout[:] = self.dy
-        A, B = self._A, self._B
-        y_new = A[0, 0] * self.y + A[0, 1] * self.dy + B[0] * x
-        self.dy[:] = A[1, 0] * self.y + A[1, 1] * self.dy + B[1] * x
-        self.y[:] = y_new
+        # elementwise on Python floats, the same operations in the same order as
+        # y' = A00 y + A01 dy + B0 x, dy' = A10 y + A11 dy + B1 x on arrays (bit-identical)
+        y, dy = self.y.tolist(), self.dy.tolist()
+        self.out[:] = y
+        self.dout[:] = dy
+        xs = x.tolist() if isinstance(x, np.ndarray) else x
+        if not isinstance(xs, (list, tuple)) or len(xs) != self.n:
+            xs = np.broadcast_to(np.asarray(x, dtype=float), (self.n,)).tolist()
+        a00, a01, a10, a11, b0, b1 = self._coef
+        self.y[:] = [a00 * u + a01 * v + b0 * w for u, v, w in zip(y, dy, xs)]
+        self.dy[:] = [a10 * u + a11 * v + b1 * w for u, v, w in zip(y, dy, xs)]
         return self.out
 
     @property

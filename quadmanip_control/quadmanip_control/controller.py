@@ -47,6 +47,9 @@ from .attitude import AttitudePD, ReferenceFilter, SigmaReference
 from .dob import DOb
 from .impedance import ImpedanceLaw, TaskToJoint
 
+#: rows of B(q) u delivered on the zeta axes z, psi, theta1, theta2 (tau_zeta[2:6]), in q order
+_Z_DELIVERED = np.array([2, 3, 6, 7])
+
 __all__ = ['ControllerConfig', 'ImpedanceStage', 'DObStage', 'Controller', 'ZETA_NAMES', 'SIGMA_NAMES']
 
 ZETA_NAMES = ('x', 'y', 'z', 'psi', 'theta1', 'theta2')
@@ -181,6 +184,9 @@ class ImpedanceStage:
         self.dchi_e = np.zeros(6)
         self.ddchi_des = np.zeros(6)
         self.ddzeta_des = np.zeros(6)
+        from quadmanip_model.kinematics import KinematicState
+        self._ks = KinematicState()      # kinematics of this tick (Kinematics.evaluate)
+        self._v6 = np.zeros(6)
         self._ref_good = (np.zeros(6), np.zeros(6), np.zeros(6))
         self._F_good = np.zeros(6)
         self.faults = 0
@@ -250,11 +256,13 @@ class ImpedanceStage:
         if self.cfg.sigma_mode == 'smoothed':
             s = self.smoother
             w = s.bandwidth
-            self.sigma_s[:] = s.step(self.q[SIGMA_IDX])        # y_k (state at t_k), rate in s.dout
-            self.q_fb[SIGMA_IDX] = self.sigma_s
-            self.dq_fb[SIGMA_IDX] = s.dout
-            self.dq_quad_fb[SIGMA_IDX] = s.dout
-            self.ddsigma[:] = w * w * (self.q[SIGMA_IDX] - self.sigma_s) - 2.0 * w * s.dout
+            sig = self.q[4:6].tolist()                         # sigma = q[SIGMA_IDX], SIGMA_IDX = [4, 5]
+            self.sigma_s[:] = s.step(sig)                      # y_k (state at t_k), rate in s.dout
+            self.q_fb[4:6] = self.sigma_s
+            self.dq_fb[4:6] = s.dout
+            self.dq_quad_fb[4:6] = s.dout
+            ww, w2 = w * w, 2.0 * w
+            self.ddsigma[:] = [ww * (a - b) - w2 * c for a, b, c in zip(sig, self.sigma_s.tolist(), s.dout.tolist())]
         else:
             self.sigma_s[:] = self.q[SIGMA_IDX]
             if ddsigma is None:
@@ -262,20 +270,20 @@ class ImpedanceStage:
             else:
                 dd = np.asarray(ddsigma, dtype=float)
                 self.ddsigma[:] = dd if (dd.shape == (2,) and np.isfinite(dd).all()) else 0.0
-        kin = self.kin
-        self.chi_e[:] = kin.end_effector(self.q_fb)                  # eq:pe, eq:Re_cpct
-        J_v = kin.velocity_jacobian(self.q_fb)                       # eq:vediv (q order)
+        # one kinematics pass at (q_fb, dq_quad_fb): chi_e (eq:pe, eq:Re_cpct), J_v (eq:vediv, q order),
+        # Q_e, Q_e^-1 (eq:xedot), dJ_v and dQ_e along the quadratic-term rate
+        ks = self._ks
         try:
-            Q_inv = kin.Q_e_inv(self.chi_e)                          # eq:xedot
+            self.kin.evaluate(self.q_fb, self.dq_quad_fb, ks)
         except ValueError:                                           # theta_e = +-90 deg (ZYX singular)
+            self.chi_e[:] = ks.chi_e
             self._fault('end-effector Euler angles singular')
             return self.ddzeta_des
-        self.dchi_e[:] = Q_inv @ (J_v @ self.dq_fb)
-        dchi_q = Q_inv @ (J_v @ self.dq_quad_fb)
-        dJ_v = kin.velocity_jacobian_dot(self.q_fb, self.dq_quad_fb)
+        self.chi_e[:] = ks.chi_e
+        np.dot(ks.Q_e_inv, np.dot(ks.J_v, self.dq_fb, out=self._v6), out=self.dchi_e)
         self.law.step(chi_r, dchi_r, ddchi_r, self.chi_e, self.dchi_e, self._F_good)   # eq:xe_des
         self.ddchi_des[:] = self.law.ddchi_des
-        out = self.t2j.solve(J_v, dJ_v, kin.Q_e(self.chi_e), kin.Q_e_dot(self.chi_e, dchi_q), self.dq_fb,
+        out = self.t2j.solve(ks.J_v, ks.dJ_v, ks.Q_e, ks.dQ_e, self.dq_fb,
                              self.ddchi_des, dchi_r, self.ddsigma, self.dq_quad_fb)       # eq:qdd_des
         if np.isfinite(out).all():
             self.ddzeta_des[:] = out
@@ -345,6 +353,7 @@ class DObStage:
         self.q_last = np.zeros(8)
         self.dq_hat = np.zeros(8)
         self._u_sat = np.zeros(6)
+        self._zt = np.zeros(6)
         self.faults = 0
         self.last_fault = ''
         self._primed = False
@@ -380,14 +389,16 @@ class DObStage:
         self.faults += 1
         self.last_fault = why
 
-    def _apply(self, u: np.ndarray) -> None:
-        """tau = B(q) sat(u); tell the DObs what is delivered (anti-windup)."""
+    def _apply(self, u: np.ndarray, B: Optional[np.ndarray] = None) -> None:
+        """tau = B(q) sat(u); tell the DObs what is delivered (anti-windup). ``B``: B(q) of this
+        tick if already evaluated."""
         np.clip(u, self.u_min, self.u_max, out=self._u_sat)
-        self.tau[:] = self.input_map.B(self.q) @ self._u_sat
-        zt = self.zeta_dob.tau.copy()
-        zt[2:6] = self.tau[[2, 3, 6, 7]]
+        np.dot(self.input_map.B(self.q) if B is None else B, self._u_sat, out=self.tau)
+        zt = self._zt
+        zt[:] = self.zeta_dob.tau
+        zt[2:6] = self.tau.take(_Z_DELIVERED)               # z, psi, theta1, theta2
         self.zeta_dob.override_command(zt)
-        self.sigma_dob.override_command(self.tau[SIGMA_IDX])
+        self.sigma_dob.override_command(self.tau[4:6])      # SIGMA_IDX = [4, 5]
 
     def step(self, q_meas: np.ndarray, ddzeta_des: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One tick. Returns (u, tau, tau_dis_hat) (arrays updated in place)."""
@@ -402,6 +413,7 @@ class DObStage:
         dd = np.asarray(ddzeta_des, dtype=float)
         dd_ok = dd.shape == (6,) and bool(np.isfinite(dd).all())
         zd, sd = self.zeta_dob, self.sigma_dob
+        B = self.input_map.B(q)                    # B(q) of this tick: allocation and delivered tau
         self.dq_hat[ZETA_IDX] = zd.observe(zeta)
         dsig = sd.observe(sigma)
         self.dq_hat[SIGMA_IDX] = dsig
@@ -411,7 +423,7 @@ class DObStage:
             sig_rf = self.ref_filter.step(sig_r)
             dds = self.pd.step(sig_rf, sigma, dsig)                       # eq:K_sig
             tau_s = sd.command(dds)                                       # eq:tau (sigma)
-            u = self.alloc.step(q, tau_z, tau_s)                          # eq:ufinal
+            u = self.alloc.step(q, tau_z, tau_s, B[2:8])                  # eq:ufinal
             if np.isfinite(u).all():
                 self.u[:] = u
                 self.u_safe[:] = u
@@ -425,7 +437,7 @@ class DObStage:
             self.u[:] = self.u_safe
         self.tau_cmd[ZETA_IDX] = zd.tau
         self.tau_cmd[SIGMA_IDX] = sd.tau
-        self._apply(self.u)
+        self._apply(self.u, B)
         self.tau_dis_hat[ZETA_IDX] = zd.tau_dis_hat
         self.tau_dis_hat[SIGMA_IDX] = sd.tau_dis_hat
         return self.u, self.tau, self.tau_dis_hat

@@ -25,6 +25,7 @@ import math
 from typing import Any, Optional, Sequence
 
 import numpy as np
+from scipy.linalg import lapack as _lapack
 
 from quadmanip_model.kinematics import SIGMA_IDX, ZETA_IDX
 
@@ -52,26 +53,44 @@ class ImpedanceLaw:
 
     def step(self, chi_r: np.ndarray, dchi_r: np.ndarray, ddchi_r: np.ndarray, chi_e: np.ndarray,
              dchi_e: np.ndarray, F_e_hat: np.ndarray) -> np.ndarray:
-        """ddchi_e^des (6,) [m/s^2, rad/s^2] (array updated in place)."""
-        e = self.error
-        np.subtract(chi_r, chi_e, out=e)
-        e[3:6] = wrap_angle(e[3:6])
-        np.subtract(dchi_r, dchi_e, out=self.derror)
-        out = self.ddchi_des
-        np.multiply(self.S, e, out=out)
-        out += self.D * self.derror
-        out += ddchi_r
-        out -= F_e_hat
-        return out
+        """ddchi_e^des (6,) [m/s^2, rad/s^2] (array updated in place).
+
+        Elementwise on Python floats: the same IEEE operations, in the same order, as the numpy
+        form S e + D de + ddchi_r - F_e_hat with e[3:6] = wrap_angle(e[3:6]) (bit-identical)."""
+        pi, two_pi = math.pi, 2.0 * math.pi
+        e = [a - b for a, b in zip(_floats(chi_r), _floats(chi_e))]
+        for i in (3, 4, 5):
+            e[i] = pi - (pi - e[i]) % two_pi                  # wrap_angle (np.mod == Python %)
+        de = [a - b for a, b in zip(_floats(dchi_r), _floats(dchi_e))]
+        self.error[:] = e
+        self.derror[:] = de
+        # S and D are read every tick (the impedance node changes them in place at run time)
+        self.ddchi_des[:] = [S * ei + D * dei + dd - F for S, D, ei, dei, dd, F
+                             in zip(self.S.tolist(), self.D.tolist(), e, de, _floats(ddchi_r), _floats(F_e_hat))]
+        return self.ddchi_des
+
+
+def _floats(v) -> list:
+    """A vector as a list of Python floats."""
+    return v.tolist() if isinstance(v, np.ndarray) else [float(x) for x in v]
+
+
+def _svd(J: np.ndarray):
+    """U, s, Vt of J: LAPACK dgesdd (what np.linalg.svd runs) without numpy's per-call wrapper;
+    np.linalg.svd (LinAlgError) if it does not converge."""
+    U, s, Vt, info = _lapack.dgesdd(J)
+    if info != 0:
+        return np.linalg.svd(J)
+    return U, s, Vt
 
 
 def damped_solve(J: np.ndarray, b: np.ndarray, epsilon: float) -> tuple:
     """Solve J x = b; damped least squares when s_min(J) < epsilon.
 
     Returns (x, singular: bool, s_min). Never NaN for finite inputs (x = 0 if J is not finite)."""
-    if not (np.all(np.isfinite(J)) and np.all(np.isfinite(b))):
+    if not (np.isfinite(J).all() and np.isfinite(b).all()):
         return np.zeros(J.shape[1]), True, 0.0
-    U, s, Vt = np.linalg.svd(J)
+    U, s, Vt = _svd(J)
     s_min = float(s[-1])
     if s_min >= epsilon and s_min > 0.0:
         x = Vt.T @ ((U.T @ b) / s)
@@ -117,6 +136,7 @@ class TaskToJoint:
         self.singular_count = 0
         self.s_min = float('nan')
         self._rhs = np.zeros(6)
+        self._tmp = np.zeros(6)
 
     def step(self, q: np.ndarray, dq: np.ndarray, ddchi_des: np.ndarray, dchi_r: np.ndarray,
              ddsigma: np.ndarray, dq_quadratic: Optional[np.ndarray] = None) -> np.ndarray:
@@ -143,15 +163,13 @@ class TaskToJoint:
         """eq:qdd_des from precomputed kinematics: J_v (6,8) = [J_zeta | J_sigma] in q order, its time
         derivative dJ_v (along dq_quadratic), Q_e and dQ_e (6,6)."""
         dqq = dq if dq_quadratic is None else dq_quadratic
-        J_zeta = J_v[:, ZETA_IDX]
-        J_sigma = J_v[:, SIGMA_IDX]
-        rhs = self._rhs
-        rhs[:] = Q_e @ ddchi_des
-        rhs += dQ_e @ dchi_r
-        rhs -= dJ_v @ dqq                                # dJ_zeta dzeta + dJ_sigma dsigma
-        rhs -= J_sigma @ ddsigma
+        rhs, tmp = self._rhs, self._tmp
+        np.dot(Q_e, ddchi_des, out=rhs)
+        rhs += np.dot(dQ_e, dchi_r, out=tmp)
+        rhs -= np.dot(dJ_v, dqq, out=tmp)                # dJ_zeta dzeta + dJ_sigma dsigma
+        rhs -= np.dot(J_v[:, 4:6], ddsigma, out=tmp)     # J_sigma ddsigma (SIGMA_IDX = [4, 5])
         J = self.J_used
-        J[:] = J_zeta
+        np.take(J_v, ZETA_IDX, axis=1, out=J)            # J_zeta
         if self.inversion == 'decoupled':
             J[0:3, 4:6] = 0.0
         x, singular, s_min = damped_solve(J, rhs, self.epsilon)

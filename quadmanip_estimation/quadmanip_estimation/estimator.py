@@ -212,7 +212,7 @@ class ContactEstimator:
         tau_dis_hat (8) the DOb's disturbance estimate (needed for target "dob" only).
         Returns F_e_hat (6) (the preallocated array)."""
         cfg = self.cfg
-        if not (np.all(np.isfinite(q_meas)) and np.all(np.isfinite(tau))):
+        if not (np.isfinite(q_meas).all() and np.isfinite(tau).all()):
             # the filters would be poisoned for ever: hold everything, count as a skipped update
             self.ftrls.skipped += 1
             self.ftrls.last_skip_reason = 'non-finite measurement'
@@ -233,12 +233,12 @@ class ContactEstimator:
         chi_w = kin.end_effector(q_meas)
         cm = self._chi_m
         if self._chi_init:
-            d = chi_w[3:6] - cm[3:6]
-            d += math.pi
-            np.mod(d, 2.0 * math.pi, out=d)
-            d -= math.pi
-            cm[0:3] = chi_w[0:3]
-            cm[3:6] += d
+            # d = mod(chi_w - cm + pi, 2 pi) - pi on the angles, elementwise on floats (the same
+            # operations as numpy's; np.mod and Python's % agree); cm += d
+            pi, two_pi = math.pi, 2.0 * math.pi
+            w = chi_w.tolist()
+            c = cm.tolist()
+            cm[:] = (w[0], w[1], w[2], *(ci + ((wi - ci + pi) % two_pi - pi) for wi, ci in zip(w[3:6], c[3:6])))
         else:
             cm[:] = chi_w
             self._chi_init = True

@@ -197,20 +197,7 @@ class Kinematics:
         self._p_BE = np.empty(3)
         self._rotors_B = robot.rotors.positions.copy()
         self._rotors_B.setflags(write=False)
-        # work arrays of evaluate()
-        self._ws = KinematicState()
-        self._R_BE = np.zeros((3, 3))
-        self._S = np.zeros((3, 3))
-        self._W = np.zeros((3, 3))
-        self._dR = np.zeros((3, 3))
-        self._M3 = np.zeros((3, 3))
-        self._M32 = np.zeros((3, 2))
-        self._omega = np.zeros(3)
-        self._dr = np.zeros(3)
-        self._v3a = np.zeros(3)
-        self._v3b = np.zeros(3)
-        self._I63 = np.zeros((6, 3))
-        self._I63[0:3, 0:3] = np.eye(3)
+        self._ws = KinematicState()     # work state of the convenience wrappers of evaluate()
 
     # ---- arm in the body frame (eq:vbeb) ------------------------------------------------------
     def p_eb(self, theta: np.ndarray) -> np.ndarray:
@@ -300,45 +287,92 @@ class Kinematics:
         return self._rotors_B
 
     # ---- everything at once (hot path) --------------------------------------------------------
+    def _pose(self, q) -> tuple:
+        """Scalar pose terms at q, on Python floats (numpy calls on 3-vectors cost more in overhead
+        than in arithmetic): (trig of psi, theta and the arm joints, a = L1 + L2 c2), R_b (row-major,
+        eq:Rb), p^b_eb (eq:pe), r = R_b p^b_eb, p_e, R_e = R_b R^b_e (row-major, eq:Re_cpct)."""
+        x, y, z, psi, th, ph, t1, t2 = q.tolist() if isinstance(q, np.ndarray) else [float(v) for v in q]
+        cps, sps = math.cos(psi), math.sin(psi)
+        cth, sth = math.cos(th), math.sin(th)
+        cph, sph = math.cos(ph), math.sin(ph)
+        c1, s1, c2, s2 = math.cos(t1), math.sin(t1), math.cos(t2), math.sin(t2)
+        # R_b, the expressions of _rot_zyx_into
+        r00, r01, r02 = cps * cth, sph * sth * cps - sps * cph, sps * sph + cps * sth * cph
+        r10, r11, r12 = sps * cth, cps * cph + sps * sth * sph, sps * sth * cph - cps * sph
+        r20, r21, r22 = -sth, cth * sph, cth * cph
+        # p^b_eb, the expressions of _p_eb_into
+        L0, L1, L2 = self.L0, self.L1, self.L2
+        a = L1 + L2 * c2
+        px, py, pz = -L2 * s2, a * s1, -L0 - a * c1
+        rx = r00 * px + r01 * py + r02 * pz
+        ry = r10 * px + r11 * py + r12 * pz
+        rz = r20 * px + r21 * py + r22 * pz
+        # R^b_e = Rx(theta1) Ry(theta2) = [[c2, 0, s2], [s1 s2, c1, -s1 c2], [-c1 s2, s1, c1 c2]]
+        b10, b20, b12, b22 = s1 * s2, -c1 * s2, -s1 * c2, c1 * c2
+        e = (r00 * c2 + r01 * b10 + r02 * b20, r01 * c1 + r02 * s1, r00 * s2 + r01 * b12 + r02 * b22,
+             r10 * c2 + r11 * b10 + r12 * b20, r11 * c1 + r12 * s1, r10 * s2 + r11 * b12 + r12 * b22,
+             r20 * c2 + r21 * b10 + r22 * b20, r21 * c1 + r22 * s1, r20 * s2 + r21 * b12 + r22 * b22)
+        return ((cps, sps, cth, sth, c1, s1, c2, s2, a), (r00, r01, r02, r10, r11, r12, r20, r21, r22),
+                (px, py, pz), (rx, ry, rz), (x + rx, y + ry, z + rz), e)
+
+    @staticmethod
+    def _zyx(e: tuple) -> Tuple[float, float, float]:
+        """:func:`zyx_from_rot` of a row-major 3x3 tuple."""
+        h = math.hypot(e[0], e[3])
+        theta = math.atan2(-e[6], h)
+        if h < 1e-12:
+            return math.atan2(-e[1], e[4]), theta, 0.0
+        return math.atan2(e[3], e[0]), theta, math.atan2(e[7], e[8])
+
     def evaluate(self, q: np.ndarray, dq: Optional[np.ndarray] = None,
                  out: Optional['KinematicState'] = None, derivatives: bool = True
                  ) -> 'KinematicState':
         """Fill ``out`` (or a new :class:`KinematicState`) with all quantities at (q, dq) in one
         pass: pose, chi_e, J_v, J_zeta, J_sigma, J_chi, Q_e, Q_e^-1 and, if dq is given, v_e,
         dchi_e and (if ``derivatives``) dJ_v, dJ_zeta, dJ_sigma, dQ_e. No allocation when
-        ``out`` is passed. Raises ValueError at cos(theta_e) = 0 (eq:xedot singular)."""
+        ``out`` is passed. Raises ValueError at cos(theta_e) = 0 (eq:xedot singular).
+
+        The formulas of the individual methods, evaluated on Python floats (equal to them to
+        round-off) and written into the state's arrays once each."""
         s = KinematicState() if out is None else out
-        psi, th, ph, t1, t2 = q[3], q[4], q[5], q[6], q[7]
-        R_WB = _rot_zyx_into(s.R_WB, psi, th, ph)
-        T = _T_into(s.T_b, psi, th)
-        p_BE = self._p_eb_into(s.p_BE, t1, t2)
-        Jb = self._Jb_into(self._Jb, t1, t2)
-        r = np.matmul(R_WB, p_BE, out=s.r_WE)                       # R_b p^b_eb
-        np.add(q[0:3], r, out=s.p_WE)                            # eq:pe
-        c1, s1, c2, s2 = math.cos(t1), math.sin(t1), math.cos(t2), math.sin(t2)
-        R_BE = self._R_BE
-        R_BE[0, 0], R_BE[0, 1], R_BE[0, 2] = c2, 0.0, s2
-        R_BE[1, 0], R_BE[1, 1], R_BE[1, 2] = s1 * s2, c1, -s1 * c2
-        R_BE[2, 0], R_BE[2, 1], R_BE[2, 2] = -c1 * s2, s1, c1 * c2
-        R_WE = np.matmul(R_WB, R_BE, out=s.R_WE)                    # eq:Re_cpct
-        chi = s.chi_e
-        chi[0:3] = s.p_WE
-        chi[3], chi[4], chi[5] = zyx_from_rot(R_WE)
-        # J_v = [J_b Q_b | J_eb] (eq:veph)
+        (cps, sps, cth, sth, c1, s1, c2, s2, a), R, p, r, pe, e = self._pose(q)
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
+        rx, ry, rz = r
+        L2 = self.L2
+        s.R_WB[:] = (R[0:3], R[3:6], R[6:9])
+        t02, t12 = cps * cth, sps * cth
+        s.T_b[:] = ((0.0, -sps, t02), (0.0, cps, t12), (1.0, 0.0, -sth))      # eq:Tb
+        s.p_BE[:] = p
+        s.r_WE[:] = r
+        s.p_WE[:] = pe
+        s.R_WE[:] = (e[0:3], e[3:6], e[6:9])
+        pse, the, phe = self._zyx(e)
+        s.chi_e[:] = (pe[0], pe[1], pe[2], pse, the, phe)
+        # J_v = [J_b Q_b | J_eb] (eq:veph). Column j of -Skew(r) T_b is T_b[:, j] x r;
+        # J_eb = blkdiag(R_b, R_b) J^b_eb with J^b_eb,lin = [[0, k0], [j10, k1], [j20, k2]],
+        # J^b_eb,ang = [[1, 0], [0, c1], [0, s1]] (_Jb_into).
+        j10, j20 = a * c1, a * s1
+        k0, k1, k2 = -L2 * c2, -L2 * s1 * s2, L2 * c1 * s2
+        s.J_v[:] = ((1.0, 0.0, 0.0, -ry, cps * rz, t12 * rz + sth * ry,
+                     r01 * j10 + r02 * j20, r00 * k0 + r01 * k1 + r02 * k2),
+                    (0.0, 1.0, 0.0, rx, sps * rz, -sth * rx - t02 * rz,
+                     r11 * j10 + r12 * j20, r10 * k0 + r11 * k1 + r12 * k2),
+                    (0.0, 0.0, 1.0, 0.0, -sps * ry - cps * rx, t02 * ry - t12 * rx,
+                     r21 * j10 + r22 * j20, r20 * k0 + r21 * k1 + r22 * k2),
+                    (0.0, 0.0, 0.0, 0.0, -sps, t02, r00, r01 * c1 + r02 * s1),
+                    (0.0, 0.0, 0.0, 0.0, cps, t12, r10, r11 * c1 + r12 * s1),
+                    (0.0, 0.0, 0.0, 1.0, 0.0, -sth, r20, r21 * c1 + r22 * s1))
         J = s.J_v
-        J[:, 0:3] = self._I63
-        S = _skew_into(self._S, r)
-        np.matmul(S, T, out=J[0:3, 3:6])
-        J[0:3, 3:6] *= -1.0
-        J[3:6, 3:6] = T
-        np.matmul(R_WB, Jb[0:3], out=J[0:3, 6:8])
-        np.matmul(R_WB, Jb[3:6], out=J[3:6, 6:8])
         np.take(J, ZETA_IDX, axis=1, out=s.J_zeta)
         np.take(J, SIGMA_IDX, axis=1, out=s.J_sigma)
-        # eq:xedot
-        Q = s.Q_e
-        _T_into(Q[3:6, 3:6], chi[3], chi[4])
-        Tinv = _Tinv_into(s.Q_e_inv[3:6, 3:6], chi[3], chi[4])
+        # eq:xedot: Q_e = blkdiag(I3, T(Phi_e)), Q_e^-1 = blkdiag(I3, T(Phi_e)^-1) (_T_into, _Tinv_into)
+        cpe, spe, cte, ste = math.cos(pse), math.sin(pse), math.cos(the), math.sin(the)
+        s.Q_e[3:6, 3:6] = ((0.0, -spe, cpe * cte), (0.0, cpe, spe * cte), (1.0, 0.0, -ste))
+        if abs(cte) < EULER_SINGULAR_COS:
+            raise ValueError(f'ZYX Euler-rate map singular at theta = {the!r} rad (cos theta = {cte:.3g})')
+        tt = ste / cte
+        Tinv = s.Q_e_inv[3:6, 3:6]
+        Tinv[:] = ((cpe * tt, spe * tt, 1.0), (-spe, cpe, 0.0), (cpe / cte, spe / cte, 0.0))
         Jc = s.J_chi
         Jc[0:3] = J[0:3]
         np.matmul(Tinv, J[3:6], out=Jc[3:6])
@@ -349,28 +383,55 @@ class Kinematics:
         np.matmul(Jc, dq, out=s.dchi_e)
         if not derivatives:
             return s
-        # dJ_v (see velocity_jacobian_dot)
-        dT = _dT_into(s.dT_b, psi, th, dq[3], dq[4])
-        dJb = self._dJb_into(self._dJb, t1, t2, dq[6], dq[7])
-        omega = np.matmul(T, dq[3:6], out=self._omega)
-        W = _skew_into(self._W, omega)
-        dR = np.matmul(W, R_WB, out=self._dR)
-        dr = _cross_into(self._dr, omega, r)
-        dr += np.matmul(R_WB, np.matmul(Jb[0:3], dq[6:8], out=self._v3a), out=self._v3b)
+        dpsi, dth, dph, d1, d2 = (dq.tolist() if isinstance(dq, np.ndarray) else [float(v) for v in dq])[3:8]
+        # dT_b (the expressions of _dT_into)
+        u01, u11 = -cps * dpsi, -sps * dpsi
+        u02 = -sps * cth * dpsi - cps * sth * dth
+        u12 = cps * cth * dpsi - sps * sth * dth
+        u22 = -cth * dth
+        s.dT_b[:] = ((0.0, u01, u02), (0.0, u11, u12), (0.0, 0.0, u22))
+        # d/dt J^b_eb (the expressions of _dJb_into): lin [[0, n0], [m10, n1], [m20, n2]],
+        # ang [[0, 0], [0, w41], [0, w51]]
+        m10 = -a * s1 * d1 - L2 * s2 * c1 * d2
+        m20 = a * c1 * d1 - L2 * s2 * s1 * d2
+        n0 = L2 * s2 * d2
+        n1 = -L2 * c1 * s2 * d1 - L2 * s1 * c2 * d2
+        n2 = -L2 * s1 * s2 * d1 + L2 * c1 * c2 * d2
+        w41, w51 = -s1 * d1, c1 * d1
+        # omega_b = T_b dPhi_b, dR_b = Skew(omega_b) R_b = [g_ij], dr = omega_b x r + R_b J^b_eb,lin dTheta
+        wx = -sps * dth + t02 * dph
+        wy = cps * dth + t12 * dph
+        wz = dpsi - sth * dph
+        g00, g01, g02 = wy * r20 - wz * r10, wy * r21 - wz * r11, wy * r22 - wz * r12
+        g10, g11, g12 = wz * r00 - wx * r20, wz * r01 - wx * r21, wz * r02 - wx * r22
+        g20, g21, g22 = wx * r10 - wy * r00, wx * r11 - wy * r01, wx * r12 - wy * r02
+        vx, vy, vz = k0 * d2, j10 * d1 + k1 * d2, j20 * d1 + k2 * d2
+        drx = wy * rz - wz * ry + (r00 * vx + r01 * vy + r02 * vz)
+        dry = wz * rx - wx * rz + (r10 * vx + r11 * vy + r12 * vz)
+        drz = wx * ry - wy * rx + (r20 * vx + r21 * vy + r22 * vz)
+        # dJ_v: d(-Skew(r) T_b)[:, j] = T_b[:, j] x dr + dT_b[:, j] x r; d(R_b J^b_eb) = dR_b J^b_eb + R_b dJ^b_eb
+        s.dJ_v[:] = ((0.0, 0.0, 0.0, -dry, cps * drz + u11 * rz,
+                      (t12 * drz + sth * dry) + (u12 * rz - u22 * ry),
+                      (g01 * j10 + g02 * j20) + (r01 * m10 + r02 * m20),
+                      (g00 * k0 + g01 * k1 + g02 * k2) + (r00 * n0 + r01 * n1 + r02 * n2)),
+                     (0.0, 0.0, 0.0, drx, sps * drz - u01 * rz,
+                      (-sth * drx - t02 * drz) + (u22 * rx - u02 * rz),
+                      (g11 * j10 + g12 * j20) + (r11 * m10 + r12 * m20),
+                      (g10 * k0 + g11 * k1 + g12 * k2) + (r10 * n0 + r11 * n1 + r12 * n2)),
+                     (0.0, 0.0, 0.0, 0.0, (-sps * dry - cps * drx) + (u01 * ry - u11 * rx),
+                      (t02 * dry - t12 * drx) + (u02 * ry - u12 * rx),
+                      (g21 * j10 + g22 * j20) + (r21 * m10 + r22 * m20),
+                      (g20 * k0 + g21 * k1 + g22 * k2) + (r20 * n0 + r21 * n1 + r22 * n2)),
+                     (0.0, 0.0, 0.0, 0.0, u01, u02, g00, (g01 * c1 + g02 * s1) + (r01 * w41 + r02 * w51)),
+                     (0.0, 0.0, 0.0, 0.0, u11, u12, g10, (g11 * c1 + g12 * s1) + (r11 * w41 + r12 * w51)),
+                     (0.0, 0.0, 0.0, 0.0, 0.0, u22, g20, (g21 * c1 + g22 * s1) + (r21 * w41 + r22 * w51)))
         dJ = s.dJ_v
-        tmp = self._M3
-        np.matmul(_skew_into(self._W, dr), T, out=dJ[0:3, 3:6])      # W reused: Skew(dr)
-        dJ[0:3, 3:6] += np.matmul(S, dT, out=tmp)                      # S = Skew(r)
-        dJ[0:3, 3:6] *= -1.0
-        dJ[3:6, 3:6] = dT
-        np.matmul(dR, Jb[0:3], out=dJ[0:3, 6:8])
-        dJ[0:3, 6:8] += np.matmul(R_WB, dJb[0:3], out=self._M32)
-        np.matmul(dR, Jb[3:6], out=dJ[3:6, 6:8])
-        dJ[3:6, 6:8] += np.matmul(R_WB, dJb[3:6], out=self._M32)
         np.take(dJ, ZETA_IDX, axis=1, out=s.dJ_zeta)
         np.take(dJ, SIGMA_IDX, axis=1, out=s.dJ_sigma)
-        dc = s.dchi_e
-        _dT_into(s.dQ_e[3:6, 3:6], chi[3], chi[4], dc[3], dc[4])
+        dc3, dc4 = s.dchi_e[3:5].tolist()
+        s.dQ_e[3:6, 3:6] = ((0.0, -cpe * dc3, -spe * cte * dc3 - cpe * ste * dc4),
+                            (0.0, -spe * dc3, cpe * cte * dc3 - spe * ste * dc4),
+                            (0.0, 0.0, -cte * dc4))
         return s
 
     # ---- world frame (eq:pe, eq:Re_cpct) ------------------------------------------------------
@@ -382,11 +443,8 @@ class Kinematics:
 
     def end_effector(self, q: np.ndarray) -> np.ndarray:
         """chi_e = [p_e, psi_e, theta_e, phi_e] (6,) [m, rad]; Euler angles wrapped to (-pi, pi]."""
-        p_WE, R_WE = self.base_to_ee(q)
-        chi = np.empty(6)
-        chi[0:3] = p_WE
-        chi[3:6] = zyx_from_rot(R_WE)
-        return chi
+        *_, p_WE, R_WE = self._pose(q)          # eq:pe, eq:Re_cpct on floats (as evaluate)
+        return np.array((p_WE[0], p_WE[1], p_WE[2], *self._zyx(R_WE)))
 
     def body_point_jacobian(self, q: np.ndarray, p_B: np.ndarray) -> np.ndarray:
         """(3,8) J with d/dt (p_b + R_b p_B) = J dq for a point p_B fixed in the base body [m]."""

@@ -161,6 +161,7 @@ class _Forces:
         self._dchi = np.zeros(6)
         self._Jchi = np.zeros((6, NQ))
         self._tmp8 = np.zeros(NQ)
+        self._F = np.zeros(6)
 
     @property
     def wind(self) -> Wind | None:
@@ -259,7 +260,7 @@ class _Forces:
             np.dot(euler_rate_matrix_inv(chi[3], chi[4]), Jv[3:6], out=J[3:6])   # eq:xedot
             np.dot(J, dq, out=self._dchi)
             if self.contact is not None:
-                F = self.contact.wrench(chi, self._dchi)     # eq:Tl (or the unilateral surface)
+                F = self.contact.wrench(chi, self._dchi, out=self._F)   # eq:Tl (or the unilateral surface)
                 if self.switching:
                     self.n_evals += 1
                     if F.any():
