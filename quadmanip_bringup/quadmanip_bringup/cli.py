@@ -10,6 +10,8 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     from . import run_cmd
     run_cmd.add_parser(sub)
+    from . import bench
+    bench.add_parser(sub)
     bag = sub.add_parser("bag", help="bag tools")
     bag_sub = bag.add_subparsers(dest="bag_command", required=True)
     repair_p = bag_sub.add_parser("repair", help="rebuild metadata.yaml from the .mcap files "
@@ -19,9 +21,19 @@ def main(argv: list[str] | None = None) -> int:
                           help="do not keep the original of a rebuilt file as <name>.damaged")
     info_p = bag_sub.add_parser("info", help="topics, types and counts of a bag")
     info_p.add_argument("directory")
+    add_report_parser(sub)
+    add_export_parser(sub)
+    from .replay import add_replay_parser  # dispatched through args.func
+    add_replay_parser(sub)
+    from .replay import add_compare_parser  # dispatched through args.func
+    add_compare_parser(sub)
     args = parser.parse_args(argv)
     if args.command == "bag":
         return bag_command(args)
+    if args.command == "report":
+        return report_command(args)
+    if args.command == "export":
+        return export_command(args)
     if getattr(args, "func", None) is not None:
         return args.func(args)
     print(f"quadmanip {args.command}: not implemented yet", file=sys.stderr)
@@ -49,6 +61,58 @@ def bag_command(args: argparse.Namespace) -> int:
     except BagError as exc:
         print(f"quadmanip bag {args.bag_command}: {exc}", file=sys.stderr)
         return 1
+
+
+def _fail(command: str, exc: BaseException) -> int:
+    """One line on stderr, exit status 2."""
+    print(f"quadmanip {command}: {exc}", file=sys.stderr)
+    return 2
+
+
+def add_report_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("report", help="write the report of a recorded bag (metrics, summary, figures)",
+                       description="Write BAG/report/ (or --out): metrics.json, summary.md with the "
+                       "paper's numbers beside ours, and the PNG figures (docs/report.md).")
+    p.add_argument("bag", metavar="BAG", help="the bag directory (rosbag2, MCAP storage)")
+    p.add_argument("--out", metavar="DIR", help="output directory (default: BAG/report)")
+
+
+def report_command(args: argparse.Namespace) -> int:
+    from .bagfile import BagError
+    from .report import write_report
+
+    try:
+        metrics = write_report(args.bag, args.out)
+    except (BagError, OSError) as exc:
+        return _fail("report", exc)
+    out = args.out or f"{args.bag.rstrip('/')}/report"
+    verdict = metrics["verdict"]
+    print(f"report written to {out}: contact-wrench bounds {verdict['contact_wrench_bounds']}, "
+          f"tracking recovered after the step: {verdict['tracking_recovered']}")
+    return 0
+
+
+def add_export_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("export", help="export bag topics to CSV or Parquet",
+                       description="One file per topic; array fields flattened to columns "
+                       "(chi_e_0..5), header.stamp as t [s].")
+    p.add_argument("bag", metavar="BAG", help="the bag directory")
+    p.add_argument("--format", required=True, choices=("csv", "parquet"), help="output format")
+    p.add_argument("topics", metavar="TOPIC", nargs="+", help="topics to export, e.g. /quadmanip/sim/measurement")
+    p.add_argument("--out", metavar="DIR", help="output directory (default: BAG/export)")
+
+
+def export_command(args: argparse.Namespace) -> int:
+    from .bagfile import BagError
+    from .export import export
+
+    try:
+        paths = export(args.bag, args.format, args.topics, args.out)
+    except (BagError, OSError) as exc:
+        return _fail("export", exc)
+    for path in paths:
+        print(path)
+    return 0
 
 
 if __name__ == "__main__":
