@@ -91,6 +91,7 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
                 "-p", f"duration:={scenario.duration}", "-p", f"seed:={scenario.seed}",
                 "-p", f"command_timeout:={command_timeout}", "-p", "wait_for_graph:=true",
                 "-p", f"graph_recorder:={'true' if record else 'false'}", "-p", "exit_on_complete:=false",
+                "-p", "graph_settle:=1.5",
                 "-p", f"wait_for_subscribers:={MEASUREMENT_SUBSCRIBERS if record else MEASUREMENT_SUBSCRIBERS - 1}"]
     procs: list[Proc] = []
     t_start = time.monotonic()

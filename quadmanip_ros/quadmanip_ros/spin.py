@@ -88,7 +88,8 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
         # Let the other nodes of this process finish the work in flight before they are destroyed:
         # in lockstep the plant ends the run on the last command, while the estimator of the same
         # process still has that tick's DOb output queued (its estimate was lost otherwise).
-        t_end = time.monotonic() + drain_s
+        # Not after a fault stop (non-zero exit code): the faulting node would keep reporting it.
+        t_end = time.monotonic() + (drain_s if stopper.exit_code == 0 else 0.0)
         while time.monotonic() < t_end:
             ex.spin_once(timeout_sec=0.02)
     finally:
