@@ -82,12 +82,14 @@ def run(args) -> int:
                 "faults": result.faults, "counts": result.counts}
     else:
         from .runner import RunError, run_ros
-        def prog(wall):
+        def prog(wall, sim):
+            text = (f"  sim {sim:7.2f} s / {scenario.duration:.1f} s   wall {wall:6.1f} s   "
+                    f"real-time factor {sim / max(wall, 1e-9):5.2f}x (incl. start-up)")
             if sys.stderr.isatty():
-                print(f"\r  running {wall:6.1f} s wall", end="", file=sys.stderr, flush=True)
+                print("\r" + text, end="", file=sys.stderr, flush=True)
             elif wall - _last_line[0] >= 5.0:
                 _last_line[0] = wall
-                print(f"  running {wall:6.1f} s wall", file=sys.stderr, flush=True)
+                print(text, file=sys.stderr, flush=True)
         try:
             res = run_ros(scenario, out, deploy=args.deploy, clock=args.clock, progress=prog)
         except RunError as exc:

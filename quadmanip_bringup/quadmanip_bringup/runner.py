@@ -72,6 +72,15 @@ def _tail(path: pathlib.Path, n: int = 25) -> str:
         return "(no log)"
 
 
+def _sim_progress(log: pathlib.Path, scenario: Scenario) -> float:
+    """Sim seconds reached, from the plant's PROGRESS lines (0 before the first)."""
+    try:
+        lines = [ln for ln in log.read_text(errors="replace").splitlines() if ln.startswith("PROGRESS ")]
+    except OSError:
+        return 0.0
+    return int(lines[-1].split()[1]) / float(scenario.params.sensors.rate) if lines else 0.0
+
+
 def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clock: str = "lockstep",
             record: bool = True, progress=None, command_timeout: float = 5.0) -> dict:
     if deploy not in DEPLOYMENTS:
@@ -99,6 +108,7 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
         if record:
             rec_topics = [f"{t.full()}:{t.type_name}" for t in RECORDED]
             rec_cmd = [sys.executable, "-m", "quadmanip_bringup.recorder_node", "--ros-args",
+                       "-p", "use_sim_time:=" + ("true" if clock == "lockstep" else "false"),
                        "-p", f"output:={out}", "-p", "topics:=[" + ",".join(f"'{t}'" for t in rec_topics) + "]"]
             rec = _start("recorder", rec_cmd, env, logdir)
             procs.append(rec)
@@ -125,7 +135,7 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
             time.sleep(0.1)
             if progress is not None and time.monotonic() - last >= 1.0:
                 last = time.monotonic()
-                progress(time.monotonic() - t_start)
+                progress(time.monotonic() - t_start, _sim_progress(plant_proc.log, scenario))
         code = plant_proc.popen.poll()
         if code is not None and code != 0:
             raise RunError(f"plant exited with code {code}:\n{_tail(plant_proc.log)}")

@@ -184,6 +184,8 @@ class PlantNode(Node):
             self._stopper.stop("plant fault", EXIT_PLANT_FAULT)
             raise
         self.counters["ticks"] += 1
+        if self.plant.tick % 500 == 0:   # progress for the runner (sim time), twice per sim second
+            print(f"PROGRESS {self.plant.tick} {self.n_ticks}", flush=True)
 
     def _finish(self) -> None:
         self._waiting_since = None
