@@ -13,7 +13,6 @@ import sys
 import numpy as np
 from rclpy.node import Node
 
-from quadmanip_control._node_common import load_scenario_file
 from quadmanip_control.controller import Controller
 from quadmanip_msgs.msg import EnvironmentEstimate, JointAccelCommand, Measurement, TaskReference
 from quadmanip_ros import convert, topics
