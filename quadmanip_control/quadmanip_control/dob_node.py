@@ -17,6 +17,7 @@ from quadmanip_msgs.msg import ActuatorCommand, DObOutput, JointAccelCommand, Me
 from quadmanip_model.kinematics import SIGMA_IDX, ZETA_IDX
 from quadmanip_ros import convert, topics
 from quadmanip_ros.parameters import DeclaredParams
+from quadmanip_ros.readiness import ReadinessAnnouncer
 from quadmanip_ros.spin import Stopper, run_nodes
 from quadmanip_ros.tickbuffer import TickJoin
 
@@ -28,7 +29,7 @@ STATUS_HOLD = 1
 class DObNode(Node):
     def __init__(self, stopper: Stopper, name: str = "dob", namespace: str = topics.NAMESPACE, **kw):
         super().__init__(name, namespace=namespace, **kw)
-        self.decl = DeclaredParams(self, ["robot", "control"], extra={"clock": "lockstep"})
+        self.decl = DeclaredParams(self, ["robot", "control"], extra={"clock": "lockstep", "graph_recorder": False})
         self.ctrl = Controller(self.decl.params)   # eq:gi_gv is checked here: refuses to start
         self.stage = self.ctrl.dob
         qos = topics.reliable()
@@ -39,6 +40,8 @@ class DObNode(Node):
         self.create_subscription(JointAccelCommand, topics.JOINT_ACCEL_CMD.name, lambda a: self._put("acc", a), qos)
         self._m_u, self._m_dob = ActuatorCommand(), DObOutput()
         self._ddq_des = np.zeros(8)
+        rec = 1 if self.decl.value("graph_recorder") else 0
+        self.ready = ReadinessAnnouncer(self, [(self.pub_u, 1 + rec), (self.pub_dob, 1 + rec)])
 
     def _put(self, name, msg) -> None:
         self.join.put(name, msg.tick, msg)

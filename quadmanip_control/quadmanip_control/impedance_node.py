@@ -17,6 +17,7 @@ from quadmanip_control.controller import Controller
 from quadmanip_msgs.msg import EnvironmentEstimate, JointAccelCommand, Measurement, TaskReference
 from quadmanip_ros import convert, topics
 from quadmanip_ros.parameters import DeclaredParams
+from quadmanip_ros.readiness import ReadinessAnnouncer
 from quadmanip_ros.spin import Stopper, run_nodes
 from quadmanip_ros.tickbuffer import TickJoin
 
@@ -29,7 +30,7 @@ class ImpedanceNode(Node):
         super().__init__(name, namespace=namespace, **kw)
         self.decl = DeclaredParams(self, ["robot", "control"], runtime=(
             "control.impedance.stiffness", "control.impedance.damping"),
-            extra={"clock": "lockstep", "estimate_timeout": 0.05})
+            extra={"clock": "lockstep", "estimate_timeout": 0.05, "graph_recorder": False})
         self.clock_mode = self.decl.value("clock")
         self.ctrl = Controller(self.decl.params)
         self.stage = self.ctrl.impedance
@@ -45,6 +46,8 @@ class ImpedanceNode(Node):
         self._latest_ref = None
         self._latest_est = None
         self.counters = {"ticks": 0, "estimate_stale": 0}
+        rec = 1 if self.decl.value("graph_recorder") else 0
+        self.ready = ReadinessAnnouncer(self, [(self.pub, 1 + rec)])
 
     def _on_meas(self, m: Measurement) -> None:
         if self.clock_mode == "lockstep":

@@ -17,6 +17,7 @@ from quadmanip_model.kinematics import Kinematics
 from quadmanip_msgs.msg import Measurement, TaskReference
 from quadmanip_ros import convert, topics
 from quadmanip_ros.parameters import DeclaredParams
+from quadmanip_ros.readiness import ReadinessAnnouncer
 from quadmanip_ros.spin import Stopper, run_nodes
 
 
@@ -24,7 +25,7 @@ class ReferenceNode(Node):
     def __init__(self, stopper: Stopper, name: str = "reference", namespace: str = topics.NAMESPACE, **kw):
         super().__init__(name, namespace=namespace, **kw)
         self.decl = DeclaredParams(self, ["robot", "sensors"], extra={
-            "scenario_file": "", "duration": 30.0, "workspace_min": [-5.0, -5.0, 0.05], "workspace_max": [5.0, 5.0, 5.0],
+            "scenario_file": "", "duration": 30.0, "graph_recorder": False, "workspace_min": [-5.0, -5.0, 0.05], "workspace_max": [5.0, 5.0, 5.0],
             "max_rate": [1.0, 1.0, 1.0, 2.0, 2.0, 2.0], "max_accel": [5.0, 5.0, 5.0, 20.0, 20.0, 20.0]})
         v = self.decl.value
         self.scenario = load_scenario_file(v("scenario_file"))
@@ -42,6 +43,8 @@ class ReferenceNode(Node):
         self.create_subscription(TaskReference, topics.REFERENCE_EXTERNAL.name, self._on_external, topics.reliable(10))
         self._msg = TaskReference()
         self._ext = None
+        rec = 1 if v("graph_recorder") else 0
+        self.ready = ReadinessAnnouncer(self, [(self.pub, 1 + rec)])
 
     def _publish(self, k: int) -> None:
         if self.external:

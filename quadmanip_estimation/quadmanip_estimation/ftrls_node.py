@@ -16,6 +16,7 @@ from quadmanip_estimation.estimator import ContactEstimator
 from quadmanip_msgs.msg import DObOutput, EnvironmentEstimate, Measurement
 from quadmanip_ros import convert, topics
 from quadmanip_ros.parameters import DeclaredParams
+from quadmanip_ros.readiness import ReadinessAnnouncer
 from quadmanip_ros.spin import Stopper, run_nodes
 from quadmanip_ros.tickbuffer import TickJoin
 
@@ -24,7 +25,7 @@ class FTRLSNode(Node):
     def __init__(self, stopper: Stopper, name: str = "ftrls", namespace: str = topics.NAMESPACE, **kw):
         super().__init__(name, namespace=namespace, **kw)
         self.decl = DeclaredParams(self, ["robot", "control", "estimation"], runtime=(
-            "estimation.forgetting_gain", "estimation.min_forgetting_factor"))
+            "estimation.forgetting_gain", "estimation.min_forgetting_factor"), extra={"graph_recorder": False})
         self.est = ContactEstimator(self.decl.params)
         qos = topics.reliable()
         self.pub_w = self.create_publisher(WrenchStamped, topics.CONTACT_WRENCH_ESTIMATE.name, qos)
@@ -33,6 +34,8 @@ class FTRLSNode(Node):
         self.create_subscription(Measurement, topics.MEASUREMENT.name, lambda m: self._put("meas", m), qos)
         self.create_subscription(DObOutput, topics.DOB_OUTPUT.name, lambda d: self._put("dob", d), qos)
         self._m_w, self._m_e = WrenchStamped(), EnvironmentEstimate()
+        rec = 1 if self.decl.value("graph_recorder") else 0
+        self.ready = ReadinessAnnouncer(self, [(self.pub_e, 1 + rec), (self.pub_w, rec)])
 
     def _put(self, name, msg) -> None:
         self.join.put(name, msg.tick, msg)

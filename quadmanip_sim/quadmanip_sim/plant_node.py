@@ -33,6 +33,8 @@ from quadmanip_ros import convert
 from quadmanip_ros import diagnostics as diag
 from quadmanip_ros import topics
 from quadmanip_ros.parameters import DeclaredParams
+from quadmanip_ros.readiness import READY_QOS, READY_TOPIC
+from std_msgs.msg import String
 from quadmanip_ros.spin import Stopper, run_nodes
 from quadmanip_sim.plant import Plant
 
@@ -81,6 +83,8 @@ class PlantNode(Node):
         self._start_wall = time.monotonic()
         self._wait_subs = int(v("wait_for_subscribers"))
         self._start_timeout = float(v("start_timeout"))
+        self._ready_nodes: set = set()
+        self.create_subscription(String, READY_TOPIC, lambda m: self._ready_nodes.add(m.data), READY_QOS)
         self._poll = self.create_timer(0.01, self._poll_timer)
         self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
 
@@ -91,11 +95,19 @@ class PlantNode(Node):
         subscribers and the command its publisher, and (``wait_for_graph``) until every link of the
         loop is visible in the graph (with the recorder, one more reader each), then ``graph_settle``
         seconds more so that the other participants' matching completes too."""
+        rec = 1 if self.decl.value("graph_recorder") else 0
         if not (self.pub_meas.get_subscription_count() >= self._wait_subs
-                and self.sub_cmd.get_publisher_count() >= 1):
+                and self.sub_cmd.get_publisher_count() >= 1
+                and self.pub_clock.get_subscription_count() >= rec
+                and self.pub_truth.get_subscription_count() >= rec
+                and self.pub_wrench.get_subscription_count() >= rec):
             self._ready_since = None
             return False
         if self.decl.value("wait_for_graph"):
+            # every loop node has matched its readers (writer side), see quadmanip_ros.readiness
+            if not {"impedance", "dob", "ftrls", "reference"} <= self._ready_nodes:
+                self._ready_since = None
+                return False
             extra = 1 if self.decl.value("graph_recorder") else 0
             ns = topics.NAMESPACE
             for t, subs in ((topics.REFERENCE, 1), (topics.JOINT_ACCEL_CMD, 1), (topics.ACTUATOR_CMD, 1),
