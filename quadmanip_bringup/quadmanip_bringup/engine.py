@@ -84,7 +84,6 @@ class Engine:
             "wtrue": topics.CONTACT_WRENCH_TRUE, "ref": topics.REFERENCE, "acc": topics.JOINT_ACCEL_CMD,
             "u": topics.ACTUATOR_CMD, "dob": topics.DOB_OUTPUT, "west": topics.CONTACT_WRENCH_ESTIMATE,
             "env": topics.ENVIRONMENT_ESTIMATE}
-        from .bagfile import DEFAULT_QOS, qos_yaml  # noqa: F401  (reliable, keep-last 1000)
         for key, t in self._topic.items():
             if key == "truth" and not self.record_truth:
                 continue

@@ -197,6 +197,11 @@ class ImpedanceStage:
     def singular_count(self) -> int:
         return self.t2j.singular_count
 
+    @property
+    def primed(self) -> bool:
+        """True once reset (explicitly or by the first step) with a starting measurement."""
+        return self._primed
+
     def reset(self, q0: np.ndarray, ref0: Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]] = None) -> None:
         """Start at rest at q0 (8,); ref0 the reference to hold if the first one is bad."""
         q0 = np.asarray(q0, dtype=float)
@@ -357,6 +362,11 @@ class DObStage:
         self.faults = 0
         self.last_fault = ''
         self._primed = False
+
+    @property
+    def primed(self) -> bool:
+        """True once reset (explicitly or by the first step) with a starting measurement."""
+        return self._primed
 
     @property
     def sigma_r(self) -> np.ndarray:

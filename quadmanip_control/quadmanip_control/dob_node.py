@@ -19,6 +19,7 @@ from quadmanip_ros import convert, topics
 from quadmanip_ros.parameters import DeclaredParams
 from quadmanip_ros.readiness import ReadinessAnnouncer
 from quadmanip_ros.spin import Stopper, run_nodes
+from quadmanip_ros.stamps import stamp_ns
 from quadmanip_ros.tickbuffer import TickJoin
 
 import numpy as np
@@ -51,12 +52,12 @@ class DObNode(Node):
     def _compute(self, m: Measurement, a: JointAccelCommand) -> None:
         k = m.tick
         st = self.stage
-        if k == 0 or not st._primed:
+        if k == 0 or not st.primed:
             st.reset(m.q, self.ctrl.dynamics.gravity(m.q))
         faults = st.faults
         u, tau, tau_dis = st.step(m.q, a.ddzeta_des)
         status = STATUS_HOLD if st.faults != faults else 0
-        ns = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+        ns = stamp_ns(m.header.stamp)
         self.pub_u.publish(convert.actuator(self._m_u, k, ns, u, status))
         self._ddq_des[ZETA_IDX] = a.ddzeta_des
         self._ddq_des[SIGMA_IDX] = st.ddsigma_des

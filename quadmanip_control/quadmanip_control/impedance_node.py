@@ -19,6 +19,7 @@ from quadmanip_ros import convert, topics
 from quadmanip_ros.parameters import DeclaredParams
 from quadmanip_ros.readiness import ReadinessAnnouncer
 from quadmanip_ros.spin import Stopper, run_nodes
+from quadmanip_ros.stamps import stamp_ns
 from quadmanip_ros.tickbuffer import TickJoin
 
 STATUS_DAMPED = 4
@@ -76,7 +77,7 @@ class ImpedanceNode(Node):
 
     def _compute(self, m: Measurement, r: TaskReference | None, e: EnvironmentEstimate | None) -> None:
         k = m.tick
-        if k == 0 or not self.stage._primed:
+        if k == 0 or not self.stage.primed:
             self.stage.reset(m.q)
         status = 0
         F = None
@@ -91,7 +92,7 @@ class ImpedanceNode(Node):
         dd = self.stage.step(m.q, ref, F)
         if self.stage.singular_count != sing_before:
             status |= STATUS_DAMPED
-        self.pub.publish(convert.joint_accel(self._out, k, m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec,
+        self.pub.publish(convert.joint_accel(self._out, k, stamp_ns(m.header.stamp),
                                              dd, self.stage.ddchi_des, 0.0, status))
         self.counters["ticks"] += 1
         new = self.decl.take_pending()

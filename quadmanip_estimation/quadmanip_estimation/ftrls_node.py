@@ -18,6 +18,7 @@ from quadmanip_ros import convert, topics
 from quadmanip_ros.parameters import DeclaredParams
 from quadmanip_ros.readiness import ReadinessAnnouncer
 from quadmanip_ros.spin import Stopper, run_nodes
+from quadmanip_ros.stamps import stamp_ns
 from quadmanip_ros.tickbuffer import TickJoin
 
 
@@ -45,7 +46,7 @@ class FTRLSNode(Node):
     def _compute(self, m: Measurement, d: DObOutput) -> None:
         e = self.est
         F = e.step(m.q, d.tau, d.tau_dis_hat)
-        ns = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+        ns = stamp_ns(m.header.stamp)
         self.pub_w.publish(convert.wrench(self._m_w, ns, F))
         self.pub_e.publish(convert.environment(self._m_e, m.tick, ns, F, e.stiffness, e.damping, e.wind,
                                                e.forgetting_factor, e.residual_norm, e.skipped,
