@@ -3,8 +3,8 @@ error of the contact-wrench estimate is at most 0.03 N (x, y), 0.005 N (z), 0.00
 0.007 N m (theta, phi) ("Estimation of the End-effector Contact Force"), and tracking recovers after the
 15 s uncertainty step ("Impedance Control").
 
-Measured (seed 1, this code): the bounds are NOT all met -- see docs/deviations.md ("End to end") and
-the issue note. The assertions below are the paper's bounds, unchanged; the test is marked as an
+Measured (seed 1, this code): the force bounds are NOT all met -- see docs/deviations.md ("End to end")
+and the issue note; tracking recovers on every axis (with estimation.input_effectiveness, the default). The assertions below are the paper's bounds, unchanged; the test is marked as an
 expected failure (strict: it reports XPASS -> failure the day the bounds are met, so the mark must then
 be removed)."""
 from __future__ import annotations
@@ -71,8 +71,6 @@ def test_estimate_is_finite_and_bounded(paper_run):
     assert np.all(err[:2] <= BOUNDS[:2])
 
 
-@pytest.mark.xfail(strict=True, reason="measured: z does not recover (RMS 94 mm over 25-30 s vs 4.5 mm "
-                                       "before the step): the biased F_e_hat_z enters eq:xe_des; docs/deviations.md")
 def test_tracking_recovers_after_the_uncertainty_step(paper_run):
     """'Impedance Control': tracking recovers after the 15 s step. Recovered = over the last 5 s
     (25-30 s) the RMS tracking error of every task axis is within twice its RMS over 10-15 s (before

@@ -22,6 +22,14 @@ State estimation (``regression_filter``)
 - ``"naive"``: q raw, dq and ddq from first-order filters (g_v, the paper's velocity filter), tau raw
   -- the straightforward reading of the paper, kept as a baseline.
 
+Input effectiveness (``input_effectiveness``, default true; docs/deviations.md "End to end")
+-----------------------------------------------------------------------------------------------
+One more FTRLS parameter c with the (filtered) target itself as its column: tau_applied = (1 - c) B u.
+With nominal rigid-body parameters a thrust loss (the paper's 10 % input step) can otherwise only be
+explained as contact. A 10 % inertia increase folds into it too (c -> 1 - 0.9/1.1, h_l -> h_l/1.1).
+Needs ``inertial_parameters = 'none'`` (else c is the overall scale of h, not identifiable). Cost: c
+trades against S_z on a slow trajectory, so the steady z estimate is noisier (measured in the tests).
+
 Output (eq:SPRLS_thl): F_e_hat = Y_e(chi_hat, dchi_hat) h_l_hat, with chi_hat, dchi_hat from a second
 SVF on chi_e(q_meas) (``output_bandwidth``), lag-compensated (exact for a quadratic chi_e(t)). Its
 noise reaches F_e_hat through S_c and D_c only.
@@ -64,6 +72,7 @@ _DEFAULTS: dict[str, tuple[Any, str]] = {
     'inertial_parameters': ('none', 'str'),
     'estimate_wind': (True, 'bool'),
     'warmup_time': (2.0, 'nonneg'),
+    'input_effectiveness': (True, 'bool'),
 }
 _CHOICES = {'regression_filter': ('svf', 'naive'), 'target': ('applied', 'dob'),
             'inertial_parameters': ('all', 'gravity', 'none'),
@@ -90,6 +99,11 @@ class EstimatorConfig:
             setattr(self, name, self._check(key, raw, kind, name))
         if overrides:
             raise ParameterError(f'estimation: unknown override(s) {sorted(overrides)}')
+        if self.input_effectiveness and self.inertial_parameters != 'none':
+            raise ParameterError(
+                "parameter 'estimation.input_effectiveness' = true needs 'estimation.inertial_parameters' = "
+                f"'none' (got {self.inertial_parameters!r}): with estimated rigid-body parameters the input "
+                'scale c is not identifiable (c and the overall scale of h are one direction)')
 
     @staticmethod
     def _check(key: str, raw: Any, kind: str, name: str) -> Any:
@@ -134,13 +148,18 @@ class ContactEstimator:
         self.regressor = regressor if regressor is not None else Regressor(params.robot)
         self.kinematics = kinematics if kinematics is not None else Kinematics(params.robot)
         reg = self.regressor
-        self.n_h = reg.n_h
         self.sl_i, self.sl_l, self.sl_w = reg.sl_i, reg.sl_l, reg.sl_w
+        # optional column n_h: the target itself, coefficient c = 1 - kappa (kappa: the actuators'
+        # effectiveness relative to the nominal B u, e.g. a thrust loss); see the module docstring
+        self._n_reg = reg.n_h
+        self.n_h = reg.n_h + (1 if cfg.input_effectiveness else 0)
 
         # initial estimate: nominal rigid-body parameters, no contact, no wind
         if h0 is None:
             h0 = np.zeros(self.n_h)
             h0[self.sl_i] = reg.h_i(params.robot)
+        elif h0.size != self.n_h:
+            raise ValueError(f'h0 has {h0.size} entries; the estimator has {self.n_h} parameters')
         mask = np.ones(self.n_h, dtype=bool)
         names_i = reg.column_names[self.sl_i]
         if cfg.inertial_parameters == 'none':
@@ -266,7 +285,10 @@ class ContactEstimator:
         if self.ticks * self.dt >= cfg.warmup_time:
             # after the SVF's start transient (its initial state assumes constant signals before
             # t = 0, which the dynamics do not satisfy), so that it never enters the estimate
-            Y = reg.Y(qb, vb, ab, chi, dchi, out=self._Y)
+            Y = self._Y
+            reg.Y(qb, vb, ab, chi, dchi, out=Y[:, :self._n_reg])
+            if self.n_h > self._n_reg:
+                Y[:, self._n_reg] = self._tau_f
             self.accepted = self.ftrls.update(Y, self._tau_f)
         else:
             self.accepted = False

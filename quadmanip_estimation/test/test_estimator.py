@@ -77,7 +77,8 @@ def test_wind_is_not_mistaken_for_contact(model, wind_only, inertial, torque_tol
     (slow identification of 40 parameters with a 1 s memory)."""
     p, reg, _ = model
     h, data = wind_only
-    est, F, _ = _run(model, data, inertial_parameters=inertial)
+    # input_effectiveness needs known rigid-body parameters (with 'all', c is the overall scale of h)
+    est, F, _ = _run(model, data, inertial_parameters=inertial, input_effectiveness=(inertial == 'none'))
     late = F[10000:].max(axis=0)
     with capsys.disabled():
         print(f'\n[{inertial}] max |F_e_hat| over 10..15 s, wind only: {np.array2string(late, precision=5)}'
@@ -104,19 +105,22 @@ def test_contact_parameters_identified_without_noise(model, contact):
     assert np.all(E[15000:].max(axis=0) < 0.1 * PAPER_BOUNDS)
 
 
-def test_noisy_measurements_against_the_paper_bounds(model, contact, capsys):
-    """q + N(1e-3, 5e-3): max |F_e_hat - F_e| after 8 s. x, y, tilt, yaw meet the paper's bounds on
-    this trajectory; z does not (about 1.6x, damping D_z poorly excited in a 1 s memory), see
-    docs/deviations.md."""
+@pytest.mark.parametrize('input_effectiveness', [False, True])
+def test_noisy_measurements_against_the_paper_bounds(model, contact, input_effectiveness, capsys):
+    """q + N(1e-3, 5e-3): max |F_e_hat - F_e| after 8 s. Without the input-effectiveness column x, y,
+    tilt, yaw meet the paper's bounds on this trajectory; z does not (about 1.6x, damping D_z poorly
+    excited in a 1 s memory). With it (the default, for the actuator loss) z pays for the c-S_z
+    trade: measured 0.044 N (8.8x), asserted below 10x; see docs/deviations.md "End to end"."""
     _, data = contact
-    est, _, E = _run(model, data, noise_seed=0)
+    est, _, E = _run(model, data, noise_seed=0, input_effectiveness=input_effectiveness)
     after3 = E[3000:].max(axis=0)
     after8 = E[8000:].max(axis=0)
     with capsys.disabled():
-        print(f'\nnoisy q: max |F_e error| after 3 s {np.array2string(after3, precision=4)}, '
-              f'after 8 s {np.array2string(after8, precision=4)}; paper {PAPER_BOUNDS}')
+        print(f'\nnoisy q (input_effectiveness {input_effectiveness}): max |F_e error| after 3 s '
+              f'{np.array2string(after3, precision=4)}, after 8 s {np.array2string(after8, precision=4)}; '
+              f'paper {PAPER_BOUNDS}')
     assert np.all(after8[[0, 1, 3, 4, 5]] < PAPER_BOUNDS[[0, 1, 3, 4, 5]])
-    assert after8[2] < 3 * PAPER_BOUNDS[2]
+    assert after8[2] < (10 if input_effectiveness else 3) * PAPER_BOUNDS[2]
     assert est.skipped == 0
 
 
@@ -168,3 +172,56 @@ def test_bad_settings_name_the_key(model):
         ContactEstimator(p, regressor=reg, kinematics=kin, regression_filter='kalman')
     with pytest.raises(ParameterError, match='estimation.svf_order'):
         ContactEstimator(p, regressor=reg, kinematics=kin, svf_order=2)
+
+
+def _run_input_loss(model, data, kappa, t_step, **overrides):
+    """The actuators deliver kappa x the nominal input from t_step on: the estimator's target B u
+    (nominal) is then tau_true / kappa."""
+    p, reg, kin = model
+    est = ContactEstimator(p, regressor=reg, kinematics=kin, **overrides)
+    E, c = [], []
+    for s in data:
+        scale = 1.0 / kappa if s.t >= t_step else 1.0
+        E.append(est.step(s.q, s.tau * scale) - s.F_e)
+        c.append(est.h[-1] if est.n_h > reg.n_h else 0.0)
+    return est, np.abs(np.array(E)), np.array(c)
+
+
+@pytest.fixture(scope='module')
+def contact_30s(model):
+    return _data(model, np.full(6, 0.1), np.full(6, 0.01), 30.0)
+
+
+def test_input_effectiveness_column_absorbs_an_actuator_loss(model, contact_30s, capsys):
+    """A 10 % actuator loss at 10 s (the paper's uncertainty step, input side): with nominal rigid-body
+    parameters and no input-effectiveness column the FTRLS can only explain the missing 0.1 B u as
+    contact; with the column (estimation.input_effectiveness) c -> 1 - kappa and the contact estimate
+    comes back to the paper's accuracy. Noise-free data; c overshoots first (0.34) and settles in ~8 s,
+    the trade of c against S_z being weakly excited on this trajectory."""
+    p, reg, _ = model
+    _, data = contact_30s
+    est, E_c, c = _run_input_loss(model, data, 0.9, 10.0, input_effectiveness=True)
+    _, E_0, _ = _run_input_loss(model, data, 0.9, 10.0, input_effectiveness=False)
+    late = slice(21000, None)                     # 11 s after the step
+    with capsys.disabled():
+        print(f"\nactuator loss 10 %: c(30 s) {c[-1]:.5f}; max |F_e error| 21-30 s with c "
+              f"{np.array2string(E_c[late].max(axis=0), precision=5)}, without {np.array2string(E_0[late].max(axis=0), precision=4)}")
+    assert est.n_h == reg.n_h + 1
+    assert abs(c[-1] - 0.1) < 1e-3, c[-1]
+    assert np.all(E_c[late].max(axis=0) < PAPER_BOUNDS), E_c[late].max(axis=0)
+    assert E_0[late, 2].max() > 10 * PAPER_BOUNDS[2]   # without it z is wrong (the paper-scenario failure)
+    # The cost, before the step: c is not exactly 0 (measured 1.07e-3, the SVF's commutator error,
+    # below 2 % of the loss to detect) and it trades against S_z: z is 7.5e-3 N at 8-10 s (without the
+    # column < 5e-4 N), the other axes stay inside the paper's bounds.
+    assert np.abs(c[5000:10000]).max() < 0.02 * 0.1
+    pre = E_c[8000:10000].max(axis=0)
+    assert np.all(pre[[0, 1, 3, 4, 5]] < PAPER_BOUNDS[[0, 1, 3, 4, 5]]), pre
+    assert pre[2] < 2 * PAPER_BOUNDS[2], pre
+
+
+def test_input_effectiveness_with_estimated_inertia_is_refused(model):
+    p, reg, kin = model
+    with pytest.raises(ParameterError, match="estimation.input_effectiveness.*inertial_parameters.*'all'"):
+        ContactEstimator(p, regressor=reg, kinematics=kin, inertial_parameters='all')
+    est = ContactEstimator(p, regressor=reg, kinematics=kin, inertial_parameters='all', input_effectiveness=False)
+    assert est.n_h == reg.n_h

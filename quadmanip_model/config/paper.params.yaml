@@ -96,3 +96,4 @@
       output_bandwidth: 10.0        # [rad/s] lag-compensated SVF on chi_e for F_e_hat = Y_e h_l
       naive_velocity_bandwidth: 100.0  # [rad/s] g_v of the "naive" baseline [Table CP]
       warmup_time: 2.0              # [s] no FTRLS update during the SVF start transient
+      input_effectiveness: true     # estimate c in tau_applied = (1 - c) B u (one more column) [chosen]

@@ -677,6 +677,7 @@ class EstimationParams(_Section):
     output_bandwidth: float = 10.0
     naive_velocity_bandwidth: float = 100.0
     warmup_time: float = 2.0
+    input_effectiveness: bool = True
 
     _PREFIX: ClassVar[str] = 'estimation'
     _SPECS: ClassVar[tuple] = (
@@ -695,6 +696,7 @@ class EstimationParams(_Section):
         _Spec('output_bandwidth', default=10.0, required=False, **_POS),
         _Spec('naive_velocity_bandwidth', default=100.0, required=False, **_POS),
         _Spec('warmup_time', default=2.0, required=False, **_NONNEG),
+        _Spec('input_effectiveness', 'bool', default=True, required=False),
     )
 
     def _validate(self) -> None:
