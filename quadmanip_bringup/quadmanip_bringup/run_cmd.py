@@ -26,6 +26,9 @@ def add_parser(sub) -> None:
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario or parameter key (repeatable), e.g. --set control.attitude.kp=[400,400]")
     p.add_argument("--no-report", action="store_true", help="skip the report")
+    p.add_argument("--kill", action="append", default=[], metavar="NODE@S",
+                   help="fault injection (ROS engine): SIGKILL node process NODE at sim time S; the run "
+                        "goes on, e.g. --deploy processes --kill impedance@5 (repeatable)")
     p.set_defaults(func=run)
 
 
@@ -63,6 +66,9 @@ def run(args) -> int:
           + f" -> {out}", file=sys.stderr)
     t0 = time.monotonic()
     if args.engine == "inprocess":
+        if args.kill:
+            print("quadmanip run: --kill needs the ROS engine (node processes to kill)", file=sys.stderr)
+            return 2
         if args.clock != "lockstep":
             print("quadmanip run: the in-process engine runs in lockstep only", file=sys.stderr)
             return 2
@@ -81,7 +87,7 @@ def run(args) -> int:
         info = {"engine": "inprocess", "wall_s": result.wall_s, "real_time_factor": result.real_time_factor,
                 "faults": result.faults, "counts": result.counts}
     else:
-        from .runner import RunError, run_ros
+        from .runner import RunError, parse_kill, run_ros
         def prog(wall, sim):
             text = (f"  sim {sim:7.2f} s / {scenario.duration:.1f} s   wall {wall:6.1f} s   "
                     f"real-time factor {sim / max(wall, 1e-9):5.2f}x (incl. start-up)")
@@ -91,14 +97,17 @@ def run(args) -> int:
                 _last_line[0] = wall
                 print(text, file=sys.stderr, flush=True)
         try:
-            res = run_ros(scenario, out, deploy=args.deploy, clock=args.clock, progress=prog)
+            res = run_ros(scenario, out, deploy=args.deploy, clock=args.clock, progress=prog,
+                          kill=parse_kill(args.kill))
         except RunError as exc:
             print(f"\nquadmanip run: FAILED: {exc}", file=sys.stderr)
             return 1
         print("", file=sys.stderr)
         info = {"engine": "ros", "deploy": args.deploy, "clock": args.clock, "wall_s": res["wall_s"],
                 "real_time_factor": scenario.duration / res["wall_s"], "recorder": res["recorder"],
-                "domain_id": res["domain_id"]}
+                "domain_id": res["domain_id"], "killed": res["killed"]}
+        for k in res["killed"]:
+            print(f"quadmanip run: fault injected: killed '{k['process']}' at sim {k['at_s']:.2f} s", file=sys.stderr)
     info.update(scenario=scenario.name, duration=scenario.duration, seed=scenario.seed, sets=sets)
     (out / "run.json").write_text(json.dumps(info, indent=2))
     print(f"quadmanip run: done in {time.monotonic() - t0:.1f} s (real-time factor {info['real_time_factor']:.2f}x); "

@@ -81,10 +81,37 @@ def _sim_progress(log: pathlib.Path, scenario: Scenario) -> float:
     return int(lines[-1].split()[1]) / float(scenario.params.sensors.rate) if lines else 0.0
 
 
+def parse_kill(specs) -> dict[str, float]:
+    """``["impedance@5", ...]`` -> {process name: sim time [s]} (fault injection, ``--kill``)."""
+    out: dict[str, float] = {}
+    for spec in specs or ():
+        name, sep, at = str(spec).partition("@")
+        try:
+            t = float(at) if sep else float("nan")
+        except ValueError:
+            t = float("nan")
+        if not name or not (t >= 0.0):
+            raise RunError(f"--kill {spec!r}: expected NODE@SIM_SECONDS, e.g. impedance@5")
+        out[name] = t
+    return out
+
+
 def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clock: str = "lockstep",
-            record: bool = True, progress=None, command_timeout: float = 5.0) -> dict:
+            record: bool = True, progress=None, command_timeout: float = 5.0,
+            kill: dict[str, float] | None = None) -> dict:
+    """Run the scenario through the ROS graph. ``kill`` (fault injection): {process: sim time [s]}:
+    that node process is SIGKILLed once the plant has reached the time; the others keep running to
+    the scenario's end, and the result lists the kills and what each topic then lacks (no failure)."""
     if deploy not in DEPLOYMENTS:
         raise RunError(f"unknown deployment {deploy!r}; choose from {', '.join(DEPLOYMENTS)}")
+    kill = dict(kill or {})
+    groups = {"+".join(g) for g in DEPLOYMENTS[deploy]}
+    for name in kill:
+        if name not in groups or name == "plant":
+            raise RunError(f"--kill {name}: no such node process in deployment {deploy!r} "
+                           f"(processes: {', '.join(sorted(groups - {'plant'}))}); a single node needs "
+                           "--deploy processes")
+    killed: list[dict] = []
     import shutil
     import tempfile
     if out.exists() and any(out.iterdir()):
@@ -129,8 +156,16 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
         # wait for the plant to finish the scenario; watch every process
         last = time.monotonic()
         while plant_proc.popen.poll() is None and "SCENARIO_COMPLETE" not in plant_proc.log.read_text(errors="replace"):
+            if kill:
+                sim = _sim_progress(plant_proc.log, scenario)
+                for p in procs:
+                    if p.name in kill and p.popen.poll() is None and sim >= kill[p.name]:
+                        os.killpg(p.popen.pid, signal.SIGKILL)
+                        p.popen.wait(timeout=10)
+                        killed.append({"process": p.name, "requested_s": kill[p.name], "at_s": sim})
             for p in procs:
-                if p is not plant_proc and p.popen.poll() is not None:
+                if p is not plant_proc and p.popen.poll() is not None and not any(
+                        k["process"] == p.name for k in killed):
                     raise RunError(f"node process '{p.name}' exited with code {p.popen.returncode}:\n{_tail(p.log)}")
             time.sleep(0.1)
             if progress is not None and time.monotonic() - last >= 1.0:
@@ -156,13 +191,16 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
                 lost = {t.full(): scenario.ticks - int(written.get(t.full(), 0))
                         for t in RECORDED if t.rate_hz >= 1000.0}
                 lost = {k: v for k, v in lost.items() if v != 0}
-                if lost or received != written:
+                if killed:  # the killed nodes' topics end early: expected, reported, not a failure
+                    summary["missing_after_kill"] = lost
+                elif lost or received != written:
                     raise RunError(f"the bag is incomplete: messages missing per topic {lost} "
                                    f"(received {received}, written {written})")
         for p in procs:
             if p.name != "recorder":
                 _stop(p)
-        return {"wall_s": wall, "recorder": summary, "domain_id": lease.domain_id, "bag": str(out)}
+        return {"wall_s": wall, "recorder": summary, "domain_id": lease.domain_id, "bag": str(out),
+                "killed": killed}
     finally:
         for p in procs:
             _stop(p, signal.SIGINT, timeout=10)
