@@ -46,7 +46,32 @@ def _progress_engine(k: int, n: int, wall: float) -> None:
         print(text, file=sys.stderr, flush=True)
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like SIGINT's KeyboardInterrupt so that every finally clause runs."""
+
+
+def _on_sigterm(signum, _frame):
+    raise _Terminated("SIGTERM")
+
+
 def run(args) -> int:
+    """SIGINT or SIGTERM during the run: the nodes are stopped (the recorder first, so it finalises the
+    bag: metadata.yaml written), the partial bag is kept, exit code 130 / 143, no report."""
+    import signal
+
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        return _run(args)
+    except KeyboardInterrupt as exc:
+        term = isinstance(exc, _Terminated)
+        print(f"\nquadmanip run: interrupted by {'SIGTERM' if term else 'SIGINT'}; the nodes were stopped and "
+              "the bag finalised (partial)", file=sys.stderr)
+        return 143 if term else 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _run(args) -> int:
     sets = list(args.sets)
     if args.duration is not None:
         sets.append(f"duration={args.duration}")

@@ -1,0 +1,93 @@
+"""SIGINT or SIGTERM to `quadmanip run` finalises the bag (issue 'Reliability'): the runner stops the
+nodes (the recorder first), metadata.yaml is written, its counts equal the records, rosbags reads it
+with the embedded schemas only, and the exit code says how the run ended (130 SIGINT, 143 SIGTERM)."""
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from rosbags.rosbag2 import Reader as RosbagsReader
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+pytestmark = pytest.mark.ros
+
+SIM_BEFORE_SIGNAL = 0.5   # [s] of sim time reached before the signal is sent
+
+
+def _start(out: Path, engine: str) -> tuple[subprocess.Popen, list[str]]:
+    cmd = [sys.executable, "-m", "quadmanip_bringup.cli", "run", "--duration", "60", "--engine", engine,
+           "--out", str(out), "--no-report"]
+    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True)
+    lines: list[str] = []
+
+    def pump():
+        for line in p.stderr:
+            lines.append(line)
+    threading.Thread(target=pump, daemon=True).start()
+    return p, lines
+
+
+def _processes_naming(text: str) -> list[int]:
+    """Pids whose command line contains ``text`` (from /proc)."""
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if text.encode() in (d / "cmdline").read_bytes():
+                    pids.append(int(d.name))
+            except OSError:
+                pass
+    return pids
+
+
+def _sim_reached(lines: list[str]) -> float:
+    found = [float(m.group(1)) for ln in lines for m in [re.search(r"sim\s+([0-9.]+) s /", ln)] if m]
+    return max(found, default=0.0)
+
+
+@pytest.mark.parametrize("engine, sig", [("ros", signal.SIGINT), ("ros", signal.SIGTERM),
+                                         ("inprocess", signal.SIGTERM)])
+def test_signal_finalises_the_bag(tmp_path, engine, sig):
+    out = tmp_path / "bag"
+    p, lines = _start(out, engine)
+    try:
+        deadline = time.monotonic() + 180
+        while _sim_reached(lines) < SIM_BEFORE_SIGNAL:
+            assert p.poll() is None, "".join(lines[-30:])
+            assert time.monotonic() < deadline, "no progress:\n" + "".join(lines[-30:])
+            time.sleep(0.2)
+        p.send_signal(sig)
+        rc = p.wait(timeout=90)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    assert rc == 128 + int(sig), "".join(lines[-30:])
+    assert "bag finalised" in "".join(lines)
+    assert (out / "metadata.yaml").is_file()
+    store = get_typestore(Stores.EMPTY)
+    with RosbagsReader(out) as reader:
+        types = {}
+        for conn in reader.connections:
+            types.update(get_types_from_msg(conn.msgdef.data, conn.msgtype))
+        store.register(types)
+        n = 0
+        per_topic: dict[str, int] = {}
+        for conn, _t, raw in reader.messages():
+            store.deserialize_cdr(raw, conn.msgtype)
+            per_topic[conn.topic] = per_topic.get(conn.topic, 0) + 1
+            n += 1
+        assert n == reader.message_count > 0
+        for conn in reader.connections:
+            assert per_topic.get(conn.topic, 0) == conn.msgcount
+    assert per_topic["/quadmanip/sim/measurement"] >= int(SIM_BEFORE_SIGNAL * 1000)
+    # every node process the runner started (their command lines name files in the bag directory) is gone
+    assert not _processes_naming(str(out)), "node processes left running"
