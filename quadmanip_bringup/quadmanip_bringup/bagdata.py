@@ -4,7 +4,10 @@ Messages are read with :class:`~.bagfile.BagReader` and decoded with
 ``rclpy.serialization.deserialize_message`` and the installed message class (fast, our own types); a
 type that is not importable here (or whose bytes the installed class cannot decode, e.g. another
 stack's variant of the type) is decoded from the definition embedded in the bag (``rosbags``, types
-built from the ``ros2msg`` schema, as docs/bags.md shows).
+built from the ``ros2msg`` schema, as docs/bags.md shows). ``load_run(..., columnar=True)`` instead reads
+the bytes chunk by chunk (:mod:`.mcapraw`) and decodes every topic whose type has no sequence in one
+numpy pass from the embedded definition (:mod:`.cdr`; same columns, dtypes and values), the others
+message by message as above: what replay uses.
 
 Every numeric field becomes one array with one row per message: a scalar -> ``(N,)``, a fixed array
 -> ``(N, k)`` (``GroundTruth.chi_e`` -> ``(N, 6)``), a nested message -> dotted names
@@ -77,9 +80,10 @@ class TopicData:
     log_time_ns: np.ndarray              # int64 (N,)
     fields: dict[str, np.ndarray]        # numeric fields, (N,) or (N, k)
     tick_from_stamp: bool = False        # no tick in the message: derived from the stamp
-    decoder: str = "rclpy"               # "rclpy" | "schema"
+    decoder: str = "rclpy"               # "rclpy" | "schema" | "cdr" (columnar, load_run(columnar=True))
     dropped: tuple[str, ...] = ()        # numeric sequences whose length varied between messages
     messages: list[Any] | None = None    # the decoded messages, only where asked for
+    stamp_ns: np.ndarray | None = None   # int64 (N,) header stamp [ns] (None if no header)
 
     def __len__(self) -> int:
         return int(self.log_time_ns.shape[0])
@@ -326,10 +330,14 @@ def check_topics(reader: BagReader, required: Iterable[str]) -> None:
 
 def load_run(directory: str | os.PathLike[str], topics: Iterable[str] | None = None, *,
              required: Sequence[str] = (), keep_messages: Iterable[str] = (DIAGNOSTICS,),
-             force_schema: bool = False) -> RunData:
+             force_schema: bool = False, columnar: bool = False) -> RunData:
     """Load ``topics`` (default: every topic of the bag; names not in the bag are skipped) of the bag
     at ``directory``. BagError if a topic of ``required`` is missing, empty or of the wrong type, or if
-    the bag is unreadable. ``force_schema``: decode everything from the embedded schemas."""
+    the bag is unreadable. ``force_schema``: decode everything from the embedded schemas.
+    ``columnar``: read the bytes chunk by chunk (:func:`.mcapraw.read_raw`) and decode every topic
+    whose type the columnar CDR decoder handles (:mod:`.cdr`, from the bag's embedded definition) in
+    one numpy pass (``decoder == "cdr"``); the rest (and ``keep_messages``) message by message as
+    without it. Same columns, dtypes and values either way (test_bagdata)."""
     directory = Path(directory)
     reader = BagReader(directory)
     check_topics(reader, required)
@@ -341,44 +349,78 @@ def load_run(directory: str | os.PathLike[str], topics: Iterable[str] | None = N
     dt = _dt_from_params(params)
     keep = set(keep_messages)
     decoders = _Decoders(reader, force_schema)
-    collectors: dict[str, _Collector] = {}
-    decode: dict[str, Callable[[bytes], Any]] = {}
-    how: dict[str, str] = {}
-    log_times: dict[str, list[int]] = {t: [] for t in wanted}
-    for topic, log_time_ns, raw in reader.messages(wanted):
-        fn = decode.get(topic)
-        if fn is None:
-            fn, how[topic] = _deserializer(decoders, topic, reader.topics[topic].type_name, raw)
-            decode[topic] = fn
-        try:
-            msg = fn(raw)
-        except Exception as exc:  # a single undecodable message: the bag is damaged
-            raise BagError(f"bag {directory}: message {len(log_times[topic])} on {topic} cannot be "
-                           f"decoded ({type(exc).__name__}: {exc})") from None
-        col = collectors.get(topic)
-        if col is None:
-            col = collectors[topic] = _Collector(msg, topic in keep)
-        col.add(msg)
-        log_times[topic].append(log_time_ns)
+    columns: dict[str, tuple[dict[str, np.ndarray], list[str], str, list[Any] | None]] = {}
+    log_times: dict[str, np.ndarray] = {}
+    if columnar and not force_schema:
+        from . import cdr
+        from .mcapraw import read_raw
+        raws = read_raw(reader, wanted)
+        definitions = reader.definitions()
+        for topic in wanted:
+            raw = raws[topic]
+            log_times[topic] = raw.log_time_ns
+            type_name = reader.topics[topic].type_name
+            text = definitions.get(type_name)
+            if len(raw) and topic not in keep and text:
+                try:
+                    fields = cdr.ColumnDecoder(type_name, text).decode(raw.rows, raw.length)
+                    columns[topic] = (fields, [], "cdr", None)
+                    continue
+                except cdr.CdrError:    # unsupported, or bytes that do not fit the definition: one by one
+                    pass
+            columns[topic] = _decode_each(decoders, directory, topic, type_name,
+                                          (raw.message(i) for i in range(len(raw))), topic in keep)
+    else:
+        per_topic: dict[str, list[bytes]] = {t: [] for t in wanted}
+        logs: dict[str, list[int]] = {t: [] for t in wanted}
+        for topic, log_time_ns, raw in reader.messages(wanted):
+            per_topic[topic].append(raw)
+            logs[topic].append(log_time_ns)
+        for topic in wanted:
+            log_times[topic] = np.asarray(logs[topic], dtype=np.int64)
+            columns[topic] = _decode_each(decoders, directory, topic, reader.topics[topic].type_name,
+                                          per_topic[topic], topic in keep)
     data: dict[str, TopicData] = {}
     for topic in wanted:
-        logs = np.asarray(log_times[topic], dtype=np.int64)
-        col = collectors.get(topic)
-        fields, dropped = col.arrays() if col is not None else ({}, [])
+        logs_ns = log_times[topic]
+        fields, dropped, how, messages = columns[topic]
         stamp = fields.pop("header.stamp", None)
-        t = stamp / 1e9 if stamp is not None else logs / 1e9
+        t = stamp / 1e9 if stamp is not None else logs_ns / 1e9
         tick = fields.pop("tick", None)
         data[topic] = TopicData(
             name=topic, type_name=reader.topics[topic].type_name,
             tick=np.asarray(tick, dtype=np.int64) if tick is not None else np.zeros(0, np.int64),
-            t=np.asarray(t, dtype=np.float64), log_time_ns=logs, fields=fields,
-            tick_from_stamp=tick is None, decoder=how.get(topic, "rclpy"), dropped=tuple(dropped),
-            messages=col.messages if col is not None else None)
+            t=np.asarray(t, dtype=np.float64), log_time_ns=logs_ns, fields=fields,
+            tick_from_stamp=tick is None, decoder=how, dropped=tuple(dropped), messages=messages,
+            stamp_ns=np.asarray(stamp, dtype=np.int64) if stamp is not None else None)
     _derive_ticks(data, dt)
     return RunData(directory=directory, topics=data, types=reader.types,
                    counts={n: t.message_count for n, t in reader.topics.items()},
                    metadata=reader.metadata, dt=dt, scenario=scenario, params=params, run=run,
                    warnings=warnings)
+
+
+def _decode_each(decoders: _Decoders, directory: Path, topic: str, type_name: str, raws: Iterable[bytes],
+                 keep: bool) -> tuple[dict[str, np.ndarray], list[str], str, list[Any] | None]:
+    """Decode one topic's messages one by one (rclpy, else the embedded schema) into columns."""
+    fn: Callable[[bytes], Any] | None = None
+    how = "rclpy"
+    col: _Collector | None = None
+    for n, raw in enumerate(raws):
+        if fn is None:
+            fn, how = _deserializer(decoders, topic, type_name, raw)
+        try:
+            msg = fn(raw)
+        except Exception as exc:  # a single undecodable message: the bag is damaged
+            raise BagError(f"bag {directory}: message {n} on {topic} cannot be "
+                           f"decoded ({type(exc).__name__}: {exc})") from None
+        if col is None:
+            col = _Collector(msg, keep)
+        col.add(msg)
+    if col is None:
+        return {}, [], how, None
+    fields, dropped = col.arrays()
+    return fields, dropped, how, col.messages
 
 
 def _derive_ticks(data: Mapping[str, TopicData], dt: float) -> None:
