@@ -3,8 +3,8 @@ component container would), so that deployments differ only in how nodes are gro
 
     python -m quadmanip_bringup.container plant impedance dob ftrls reference -- --ros-args ...
 
-Exit code: the plant's (0 when its scenario completes, 3 on a command timeout, 4 on a plant fault),
-2 for a bad configuration (message on stderr, no traceback).
+Exit code: the plant's (0 when its scenario completes, 3 on a command timeout / command failsafe,
+4 on a plant fault, e.g. a tumbled flight), 2 for a bad configuration (message on stderr, no traceback).
 """
 from __future__ import annotations
 
@@ -48,6 +48,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, ParameterError) as exc:
         print(f"quadmanip container ({' '.join(names)}): {exc}", file=sys.stderr, flush=True)
         return 2
+    except FloatingPointError as exc:   # the plant's state diverged (logged as FAULT by the plant node)
+        print(f"quadmanip container ({' '.join(names)}): plant fault: {exc}", file=sys.stderr, flush=True)
+        return 4
 
 
 if __name__ == "__main__":

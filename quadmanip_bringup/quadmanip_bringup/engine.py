@@ -12,6 +12,14 @@ One tick k (t_k = k dt), exactly as the nodes do it:
 
 With a `BagWriter` it records the same topics, as the same CDR bytes (the messages are filled by
 `quadmanip_ros.convert`, the code the nodes use), with log time = the sim time t_k.
+
+Outages (``run(outages={block: (t_start, t_end or None)})``, block one of ``impedance``, ``dob``,
+``estimator``, ``reference``): the block produces nothing from t_start (and again from t_end); the
+others react as the nodes' latched watchdogs make them react once tripped (docs/integration.md,
+"Failsafe chain"), with the same cores: no impedance -> DOb position hold; no estimator -> zero
+contact wrench, flagged; no reference -> the last good pose held; no DOb -> the plant's command
+failsafe (`quadmanip_sim.failsafe`: the last command for ``command_hold`` s, then hover). The wall
+time a watchdog waits before it trips costs no sim time in lockstep, so the reaction starts at once.
 """
 from __future__ import annotations
 
@@ -25,12 +33,15 @@ from quadmanip_control.controller import Controller
 from quadmanip_control.reference import reference_from_scenario
 from quadmanip_estimation.estimator import ContactEstimator
 from quadmanip_model.kinematics import SIGMA_IDX, ZETA_IDX
+from quadmanip_model.supervision import STATUS_PROPAGATED
+from quadmanip_sim.failsafe import DEFAULT_COMMAND_HOLD, CommandFailsafe, nominal_hover_input
 from quadmanip_sim.plant import Plant
 
 from .scenario import Scenario
 
 STATUS_DAMPED = 4
 STATUS_HOLD = 1
+BLOCKS = ("impedance", "dob", "estimator", "reference")
 
 
 @dataclass
@@ -94,10 +105,24 @@ class Engine:
 
     # ------------------------------------------------------------------ the loop
     def run(self, ticks: int | None = None, progress: Callable[[int, int, float], None] | None = None,
-            on_tick: Callable[[int, dict], None] | None = None) -> EngineResult:
+            on_tick: Callable[[int, dict], None] | None = None, outages: dict | None = None,
+            command_hold: float = DEFAULT_COMMAND_HOLD) -> EngineResult:
         from quadmanip_ros import convert  # message filling shared with the nodes (no rclpy.init needed)
 
         n = self.scenario.ticks if ticks is None else int(ticks)
+        down = {}
+        for block, span in (outages or {}).items():
+            if block not in BLOCKS:
+                raise ValueError(f"outage of {block!r}: blocks are {', '.join(BLOCKS)}")
+            t0_, t1_ = span
+            down[block] = (int(round(t0_ / self.dt)), None if t1_ is None else int(round(t1_ / self.dt)))
+
+        def is_down(block: str, k: int) -> bool:
+            span = down.get(block)
+            return span is not None and k >= span[0] and (span[1] is None or k < span[1])
+
+        failsafe = CommandFailsafe(command_hold, self.dt, lambda q: nominal_hover_input(
+            self.plant.input_map, self.plant.dynamics, q))
         plant, ctrl, est = self.plant, self.ctrl, self.estimator
         imp, dob = ctrl.impedance, ctrl.dob
         rec = self.writer is not None
@@ -107,6 +132,8 @@ class Engine:
         ddq_des = np.zeros(8)
         t0 = time.perf_counter()
         last_progress = t0
+        u_last = np.zeros(6)
+        status_ticks: dict[int, int] = {}
         for k in range(n):
             ns = k * self.dt_ns
             q_meas = plant.measure()
@@ -114,20 +141,26 @@ class Engine:
             if k == 0:
                 gen = reference_from_scenario(ctrl.kin.end_effector(q_meas), self._ref_scenario)
             chi_r, dchi_r, ddchi_r = gen.sample(k * self.dt)
+            ref_alive = not is_down("reference", k)
             # 3. impedance
             if k == 0:
                 imp.reset(q_meas)
-            sing = imp.singular_count
-            dd = imp.step(q_meas, (chi_r, dchi_r, ddchi_r), F_prev)
-            acc_status = STATUS_DAMPED if imp.singular_count != sing else 0
+            imp_alive = not is_down("impedance", k)
+            if imp_alive:
+                dd = imp.step(q_meas, (chi_r, dchi_r, ddchi_r) if ref_alive else None, F_prev,
+                              estimate_stale=F_prev is None and k > 0)
+                acc_status = imp.status
             # 4. DOb
             if k == 0:
                 dob.reset(q_meas, ctrl.dynamics.gravity(q_meas))
-            faults = dob.faults
-            u, tau, tau_dis = dob.step(q_meas, dd)
-            u_status = STATUS_HOLD if dob.faults != faults else 0
+            dob_alive = not is_down("dob", k)
+            if dob_alive:
+                u, tau, tau_dis = dob.step(q_meas, dd if imp_alive else None)
+                u_status = dob.status | ((acc_status & STATUS_PROPAGATED) if imp_alive else 0)
+                status_ticks[u_status] = status_ticks.get(u_status, 0) + 1
             # 5. FTRLS
-            F = est.step(q_meas, tau, tau_dis)
+            est_alive = dob_alive and not is_down("estimator", k)
+            F = est.step(q_meas, tau, tau_dis) if est_alive else None
             if rec:
                 tr = plant.truth()
                 self._rec("clock", convert.clock(m["clock"], ns), ns)
@@ -135,21 +168,35 @@ class Engine:
                 if self.record_truth:
                     self._rec("truth", convert.ground_truth(m["truth"], k, ns, tr), ns)
                 self._rec("wtrue", convert.wrench(m["wtrue"], ns, tr.F_e), ns)
-                self._rec("ref", convert.reference(m["ref"], k, ns, chi_r, dchi_r, ddchi_r), ns)
-                self._rec("acc", convert.joint_accel(m["acc"], k, ns, dd, imp.ddchi_des, 0.0, acc_status), ns)
-                self._rec("u", convert.actuator(m["u"], k, ns, u, u_status), ns)
-                ddq_des[ZETA_IDX] = dd
-                ddq_des[SIGMA_IDX] = dob.ddsigma_des
-                self._rec("dob", convert.dob_output(m["dob"], k, ns, tau, tau_dis, ddq_des, dob.sigma_r, u_status), ns)
-                self._rec("west", convert.wrench(m["west"], ns, F), ns)
-                self._rec("env", convert.environment(m["env"], k, ns, F, est.stiffness, est.damping, est.wind,
-                                                     est.forgetting_factor, est.residual_norm, est.skipped,
-                                                     0 if est.accepted else 1), ns)
+                if ref_alive:
+                    self._rec("ref", convert.reference(m["ref"], k, ns, chi_r, dchi_r, ddchi_r), ns)
+                if imp_alive:
+                    self._rec("acc", convert.joint_accel(m["acc"], k, ns, dd, imp.ddchi_des, 0.0, acc_status), ns)
+                if dob_alive:
+                    self._rec("u", convert.actuator(m["u"], k, ns, u, u_status), ns)
+                    ddq_des[ZETA_IDX] = dd if imp_alive else dob.ddzeta_hold
+                    ddq_des[SIGMA_IDX] = dob.ddsigma_des
+                    self._rec("dob", convert.dob_output(m["dob"], k, ns, tau, tau_dis, ddq_des, dob.sigma_r, u_status), ns)
+                if est_alive:
+                    self._rec("west", convert.wrench(m["west"], ns, F), ns)
+                    self._rec("env", convert.environment(m["env"], k, ns, F, est.stiffness, est.damping, est.wind,
+                                                         est.forgetting_factor, est.residual_norm, est.skipped,
+                                                         0 if est.accepted else 1), ns)
+            # 6. plant (the command failsafe when the DOb is down)
+            if dob_alive:
+                if failsafe.active:
+                    failsafe.rearm()
+                u_plant = u
+            else:
+                if not failsafe.active:
+                    failsafe.trip(k, u_last)
+                u_plant = failsafe.command(k, plant.truth().q)
+            u_last[:] = u_plant
             if on_tick is not None:
-                on_tick(k, {"q_meas": q_meas, "u": u, "F_e_hat": F, "ddzeta_des": dd, "chi_r": chi_r})
+                on_tick(k, {"q_meas": q_meas, "u": u_plant, "F_e_hat": F, "ddzeta_des": dd, "chi_r": chi_r,
+                            "u_status": u_status if dob_alive else None, "failsafe": failsafe.mode})
             F_prev = F
-            # 6. plant
-            plant.step(u)
+            plant.step(u_plant)
             if progress is not None:
                 now = time.perf_counter()
                 if now - last_progress >= 1.0 or k == n - 1:
@@ -160,4 +207,8 @@ class Engine:
                             counts=(self.writer.counts() if rec else {}),
                             faults={"impedance": imp.faults, "dob": dob.faults, "estimator_skipped": est.skipped,
                                     "singular": imp.singular_count,
-                                    "clip_counts": [int(c) for c in plant.clip_counts]})
+                                    "clip_counts": [int(c) for c in plant.clip_counts],
+                                    "position_hold_ticks": dob.hold_ticks, "failsafe_trips": failsafe.trips,
+                                    "failsafe_hold_ticks": failsafe.hold_ticks_applied,
+                                    "failsafe_hover_ticks": failsafe.hover_ticks_applied,
+                                    "u_status_ticks": status_ticks})

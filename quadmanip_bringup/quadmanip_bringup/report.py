@@ -350,7 +350,8 @@ def actuator_metrics(run: RunData) -> dict[str, Any] | None:
     if not run.has(bd.ACTUATOR_CMD):
         return None
     status = run[bd.ACTUATOR_CMD]["status"].astype(np.int64)
-    flags = {1: "holding_last_safe", 2: "failsafe_hold", 4: "damped_jacobian_inverse", 8: "estimate_stale"}
+    flags = {1: "holding_last_safe", 2: "failsafe_hold", 4: "damped_jacobian_inverse", 8: "estimate_stale",
+             16: "measurement_stale", 32: "reference_stale"}
     return {name: int(np.count_nonzero(status & bit)) for bit, name in flags.items()}
 
 

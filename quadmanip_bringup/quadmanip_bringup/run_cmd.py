@@ -35,7 +35,18 @@ def add_parser(sub) -> None:
 _last_line = [0.0]
 
 
+_stop_request: list = [None]   # in-process engine: the signal seen, acted on between two ticks
+
+
+def _on_signal_deferred(signum, _frame):
+    _stop_request[0] = signum
+
+
 def _progress_engine(k: int, n: int, wall: float) -> None:
+    import signal
+
+    if _stop_request[0] is not None:   # a safe point: the tick's messages are all written
+        raise _Terminated("SIGTERM") if _stop_request[0] == signal.SIGTERM else KeyboardInterrupt()
     """One updating line on a terminal; a line every 5 s of wall time in a log."""
     sim = k / 1000.0
     text = f"  sim {sim:7.2f} s / {n / 1000.0:.1f} s   real-time factor {sim / max(wall, 1e-9):5.2f}x"
@@ -59,7 +70,12 @@ def run(args) -> int:
     bag: metadata.yaml written), the partial bag is kept, exit code 130 / 143, no report."""
     import signal
 
-    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    # ROS engine: the runner only waits, so the signal may interrupt it anywhere; the in-process engine
+    # writes the bag in the loop, so there the signal is noted and acted on between two ticks
+    deferred = getattr(args, "engine", "ros") == "inprocess"
+    _stop_request[0] = None
+    previous = signal.signal(signal.SIGTERM, _on_signal_deferred if deferred else _on_sigterm)
+    previous_int = signal.signal(signal.SIGINT, _on_signal_deferred) if deferred else None
     try:
         return _run(args)
     except KeyboardInterrupt as exc:
@@ -69,6 +85,8 @@ def run(args) -> int:
         return 143 if term else 130
     finally:
         signal.signal(signal.SIGTERM, previous)
+        if previous_int is not None:
+            signal.signal(signal.SIGINT, previous_int)
 
 
 def _run(args) -> int:

@@ -31,9 +31,28 @@ explained in docs/deviations.md, "Control"):
   filter whose output feeds the rate-quadratic terms of eq:qdd_des (dJ dq). Default 10.
 * ``control.impedance.inversion``: ``"decoupled"`` or ``"full"`` (eq:qdd_des as printed); see
   :class:`.impedance.TaskToJoint`. Default ``"decoupled"``.
+* ``control.dob.hold_stiffness`` [1/s^2], ``control.dob.hold_damping`` [1/s] (6,) each, zeta order:
+  the PD of the DOb's failsafe position hold (below). Defaults: the impedance gains S_c,d, D_c,d mapped
+  to the joint that moves each end-effector coordinate (x, y, z, psi from x_e, y_e, z_e, psi_e;
+  theta1 from phi_e, theta2 from theta_e): [20, 20, 30, 50, 500, 100], [15, 15, 25, 100, 100, 100].
+
+Failsafe behaviour (docs/integration.md, "Failsafe chain"; the watchdogs that decide it live in
+`quadmanip_model.supervision`, the nodes only wire them):
+
+* ``ImpedanceStage.step(None, ...)`` (measurement stale): the last ddzeta_des is held, status
+  HOLD | MEASUREMENT_STALE; ``ref=None`` (reference stale): the last good pose with zero rate and
+  acceleration, status REFERENCE_STALE; ``estimate_stale=True``: a zero contact wrench, status
+  ESTIMATE_STALE.
+* ``DObStage.step(None, ...)`` (measurement stale): the last command (u, tau, tau_dis_hat) is held,
+  status HOLD | MEASUREMENT_STALE; ``ddzeta_des=None`` (command stale): position hold, the stage
+  computes ddzeta_des = K_p (zeta_hold - zeta) - K_d dzeta_hat itself, zeta_hold latched at the first
+  such tick (re-latched after the command came back and went away again), status FAILSAFE_HOLD.
+
+``status`` (bits of `quadmanip_model.supervision`) describes the last step of each stage.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Optional, Tuple
 
@@ -41,6 +60,8 @@ import numpy as np
 
 from quadmanip_model.filters import VelocityFilter
 from quadmanip_model.kinematics import SIGMA_IDX, ZETA_IDX
+from quadmanip_model.supervision import (STATUS_DAMPED, STATUS_ESTIMATE_STALE, STATUS_FAILSAFE_HOLD, STATUS_HOLD,
+                                         STATUS_MEASUREMENT_STALE, STATUS_REFERENCE_STALE)
 
 from .allocation import Allocator
 from .attitude import AttitudePD, ReferenceFilter, SigmaReference
@@ -63,6 +84,8 @@ _EXTRA_DEFAULTS = {
     'control.impedance.sigma_bandwidth': 2.0,
     'control.impedance.inversion': 'decoupled',
     'control.impedance.quadratic_velocity_bandwidth': 10.0,
+    'control.dob.hold_stiffness': [20.0, 20.0, 30.0, 50.0, 500.0, 100.0],
+    'control.dob.hold_damping': [15.0, 15.0, 25.0, 100.0, 100.0, 100.0],
 }
 
 
@@ -88,6 +111,8 @@ class ControllerConfig:
     sigma_bandwidth: float = 2.0
     inversion: str = 'decoupled'
     quadratic_velocity_bandwidth: float = 10.0
+    hold_stiffness: np.ndarray = field(default_factory=lambda: np.array(_EXTRA_DEFAULTS['control.dob.hold_stiffness']))
+    hold_damping: np.ndarray = field(default_factory=lambda: np.array(_EXTRA_DEFAULTS['control.dob.hold_damping']))
     extras_used: dict = field(default_factory=dict)
 
     @classmethod
@@ -114,6 +139,8 @@ class ControllerConfig:
             sigma_bandwidth=float(ex['control.impedance.sigma_bandwidth']),
             inversion=str(ex['control.impedance.inversion']),
             quadratic_velocity_bandwidth=float(ex['control.impedance.quadratic_velocity_bandwidth']),
+            hold_stiffness=np.array(ex['control.dob.hold_stiffness'], dtype=float),
+            hold_damping=np.array(ex['control.dob.hold_damping'], dtype=float),
             extras_used=ex,
         )
         for k, v in overrides.items():
@@ -124,6 +151,12 @@ class ControllerConfig:
             raise ValueError(f"control.impedance.sigma_mode = {cfg.sigma_mode!r}: must be 'smoothed' or 'measured'")
         if cfg.sigma_mode == 'smoothed' and not cfg.sigma_bandwidth > 0:
             raise ValueError(f'control.impedance.sigma_bandwidth = {cfg.sigma_bandwidth!r}: must be > 0 [rad/s]')
+        for key, unit in (('hold_stiffness', '1/s^2'), ('hold_damping', '1/s')):
+            v = np.asarray(getattr(cfg, key), dtype=float)
+            if v.shape != (6,) or not (np.isfinite(v).all() and (v > 0).all()):
+                raise ValueError(f'parameter control.dob.{key} = {v.tolist()!r}: must be 6 finite values > 0 [{unit}] '
+                                 '(zeta order x, y, z, psi, theta1, theta2)')
+            setattr(cfg, key, v)
         return cfg
 
 
@@ -158,8 +191,12 @@ class ImpedanceStage:
     [N, N m] (None = zero). ``ddsigma`` is used in sigma_mode "measured" only (the previous tick's
     ddsigma_des from the DOb stage; None = 0).
 
+    ``q_meas=None``: the measurement is stale -- the last ddzeta_des is held (nothing is stepped);
+    ``ref=None``: the reference is stale -- the last good pose is held with zero rate and acceleration;
+    ``estimate_stale=True``: the wrench estimate is stale -- a zero wrench is used this tick.
+
     Attributes (read-only views, updated every tick): chi_e, dchi_e (the pose and rate fed back),
-    ddchi_des, ddzeta_des, dq_hat, sigma_s (2,), faults, last_fault, singular_count.
+    ddchi_des, ddzeta_des, dq_hat, sigma_s (2,), faults, last_fault, singular_count, status (bits).
     """
 
     def __init__(self, cfg: ControllerConfig, kinematics: Any) -> None:
@@ -189,8 +226,11 @@ class ImpedanceStage:
         self._v6 = np.zeros(6)
         self._ref_good = (np.zeros(6), np.zeros(6), np.zeros(6))
         self._F_good = np.zeros(6)
+        self._F_zero = np.zeros(6)
+        self._zero6 = np.zeros(6)
         self.faults = 0
         self.last_fault = ''
+        self.status = 0
         self._primed = False
 
     @property
@@ -225,30 +265,46 @@ class ImpedanceStage:
         self.faults += 1
         self.last_fault = why
 
-    def step(self, q_meas: np.ndarray, ref: Tuple[np.ndarray, np.ndarray, np.ndarray],
-             F_e_hat: Optional[np.ndarray] = None, ddsigma: Optional[np.ndarray] = None) -> np.ndarray:
+    def step(self, q_meas: Optional[np.ndarray], ref: Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]],
+             F_e_hat: Optional[np.ndarray] = None, ddsigma: Optional[np.ndarray] = None,
+             estimate_stale: bool = False) -> np.ndarray:
         """ddzeta_des (6,) [m/s^2, rad/s^2] for this tick (array updated in place)."""
+        if q_meas is None:                      # measurement stale: hold the last command
+            if not self._primed:
+                raise ValueError('ImpedanceStage.step: no measurement yet to start from')
+            self.status = STATUS_HOLD | STATUS_MEASUREMENT_STALE
+            return self.ddzeta_des
         if not self._primed:
             self.reset(np.asarray(q_meas, dtype=float))
+        faults0, sing0 = self.faults, self.t2j.singular_count
+        status = 0
         if _sanitize_q(q_meas, self.q_last, self.dq_hat, self.dt, self.q, self._primed):
             self._fault('q_meas not finite')
         self.dq_hat[:] = self.vf.step(self.q)
         self.dq_quad[:] = self.vf_quad.step(self.q)
         self.q_last[:] = self.q
         # reference
-        try:
-            chi_r, dchi_r, ddchi_r = (np.asarray(r, dtype=float) for r in ref)
-            ok = (chi_r.shape == (6,) and dchi_r.shape == (6,) and ddchi_r.shape == (6,)
-                  and np.isfinite(chi_r).all() and np.isfinite(dchi_r).all() and np.isfinite(ddchi_r).all())
-        except (TypeError, ValueError):
-            ok = False
-        if ok:
-            self._ref_good = (chi_r, dchi_r, ddchi_r)
+        if ref is None:                         # stale: hold the last good pose, at rest
+            status |= STATUS_REFERENCE_STALE
+            chi_r, dchi_r, ddchi_r = self._ref_good[0], self._zero6, self._zero6
         else:
-            self._fault('reference not finite')
-            chi_r, dchi_r, ddchi_r = self._ref_good
+            try:
+                chi_r, dchi_r, ddchi_r = (np.asarray(r, dtype=float) for r in ref)
+                ok = (chi_r.shape == (6,) and dchi_r.shape == (6,) and ddchi_r.shape == (6,)
+                      and np.isfinite(chi_r).all() and np.isfinite(dchi_r).all() and np.isfinite(ddchi_r).all())
+            except (TypeError, ValueError):
+                ok = False
+            if ok:
+                self._ref_good = (chi_r, dchi_r, ddchi_r)
+            else:
+                self._fault('reference not finite')
+                chi_r, dchi_r, ddchi_r = self._ref_good
         # wrench estimate
-        if F_e_hat is not None:
+        F_used = self._F_good
+        if estimate_stale:                      # stale: continue with a zero contact wrench (degraded)
+            status |= STATUS_ESTIMATE_STALE
+            F_used = self._F_zero
+        elif F_e_hat is not None:
             F = np.asarray(F_e_hat, dtype=float)
             if F.shape == (6,) and np.isfinite(F).all():
                 self._F_good[:] = F
@@ -283,10 +339,11 @@ class ImpedanceStage:
         except ValueError:                                           # theta_e = +-90 deg (ZYX singular)
             self.chi_e[:] = ks.chi_e
             self._fault('end-effector Euler angles singular')
+            self.status = status | STATUS_HOLD
             return self.ddzeta_des
         self.chi_e[:] = ks.chi_e
         np.dot(ks.Q_e_inv, np.dot(ks.J_v, self.dq_fb, out=self._v6), out=self.dchi_e)
-        self.law.step(chi_r, dchi_r, ddchi_r, self.chi_e, self.dchi_e, self._F_good)   # eq:xe_des
+        self.law.step(chi_r, dchi_r, ddchi_r, self.chi_e, self.dchi_e, F_used)         # eq:xe_des
         self.ddchi_des[:] = self.law.ddchi_des
         out = self.t2j.solve(ks.J_v, ks.dJ_v, ks.Q_e, ks.dQ_e, self.dq_fb,
                              self.ddchi_des, dchi_r, self.ddsigma, self.dq_quad_fb)       # eq:qdd_des
@@ -294,6 +351,11 @@ class ImpedanceStage:
             self.ddzeta_des[:] = out
         else:
             self._fault('ddzeta_des not finite')
+        if self.t2j.singular_count != sing0:
+            status |= STATUS_DAMPED
+        if self.faults != faults0:
+            status |= STATUS_HOLD
+        self.status = status
         return self.ddzeta_des
 
     # state vector: [q_last, dq_hat (vf), dq_quad (vf_quad), smoother y, dy]
@@ -331,6 +393,12 @@ class DObStage:
     Anti-windup: the DObs are told the generalized force actually delivered (B(q) sat(u) on the
     axes z, psi, theta, phi, theta1, theta2; equal to their command when nothing saturates), so a
     saturated actuator does not wind the observers up.
+
+    Failsafes: ``q_meas=None`` holds the last command (u, tau, tau_dis_hat; nothing is stepped);
+    ``ddzeta_des=None`` is the position hold: ddzeta_des = K_p (zeta_hold - zeta) - K_d dzeta_hat
+    (``cfg.hold_stiffness``, ``cfg.hold_damping``; the yaw error wrapped; dzeta_hat the zeta DOb's
+    velocity estimate), zeta_hold = the measured zeta of the first such tick (``holding``,
+    ``zeta_hold``). ``status``: bits of the last step.
     """
 
     def __init__(self, cfg: ControllerConfig, input_map: Any, plant_inertia: Optional[np.ndarray],
@@ -359,8 +427,13 @@ class DObStage:
         self.dq_hat = np.zeros(8)
         self._u_sat = np.zeros(6)
         self._zt = np.zeros(6)
+        self.ddzeta_hold = np.zeros(6)
+        self.zeta_hold = np.zeros(6)
+        self.holding = False
+        self.hold_ticks = 0
         self.faults = 0
         self.last_fault = ''
+        self.status = 0
         self._primed = False
 
     @property
@@ -391,6 +464,7 @@ class DObStage:
         self.dq_hat[:] = 0.0
         self.u[:] = self.u_hover
         self.u_safe[:] = self.u_hover
+        self.holding = False
         self.faults = 0
         self.last_fault = ''
         self._primed = True
@@ -398,6 +472,19 @@ class DObStage:
     def _fault(self, why: str) -> None:
         self.faults += 1
         self.last_fault = why
+
+    def _position_hold(self, zeta: np.ndarray, dzeta: np.ndarray) -> np.ndarray:
+        """ddzeta_des of the failsafe position hold (PD toward the pose latched at the trip)."""
+        if not self.holding:
+            self.zeta_hold[:] = zeta
+            self.holding = True
+        e = self.ddzeta_hold
+        np.subtract(self.zeta_hold, zeta, out=e)
+        e[3] = (float(e[3]) + math.pi) % (2.0 * math.pi) - math.pi     # yaw error wrapped to [-pi, pi)
+        e *= self.cfg.hold_stiffness
+        e -= self.cfg.hold_damping * dzeta
+        self.hold_ticks += 1
+        return e
 
     def _apply(self, u: np.ndarray, B: Optional[np.ndarray] = None) -> None:
         """tau = B(q) sat(u); tell the DObs what is delivered (anti-windup). ``B``: B(q) of this
@@ -410,23 +497,36 @@ class DObStage:
         self.zeta_dob.override_command(zt)
         self.sigma_dob.override_command(self.tau[4:6])      # SIGMA_IDX = [4, 5]
 
-    def step(self, q_meas: np.ndarray, ddzeta_des: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def step(self, q_meas: Optional[np.ndarray],
+             ddzeta_des: Optional[np.ndarray]) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One tick. Returns (u, tau, tau_dis_hat) (arrays updated in place)."""
+        if q_meas is None:                      # measurement stale: hold the last command
+            if not self._primed:
+                raise ValueError('DObStage.step: no measurement yet to start from')
+            self.status = STATUS_HOLD | STATUS_MEASUREMENT_STALE
+            return self.u, self.tau, self.tau_dis_hat
         if not self._primed:
             self.reset(np.asarray(q_meas, dtype=float))
+        faults0 = self.faults
+        status = 0
         if _sanitize_q(q_meas, self.q_last, self.dq_hat, self.dt, self.q, self._primed):
             self._fault('q_meas not finite')
         q = self.q
         self.q_last[:] = q
         zeta = q[ZETA_IDX]
         sigma = q[SIGMA_IDX]
-        dd = np.asarray(ddzeta_des, dtype=float)
-        dd_ok = dd.shape == (6,) and bool(np.isfinite(dd).all())
         zd, sd = self.zeta_dob, self.sigma_dob
         B = self.input_map.B(q)                    # B(q) of this tick: allocation and delivered tau
         self.dq_hat[ZETA_IDX] = zd.observe(zeta)
         dsig = sd.observe(sigma)
         self.dq_hat[SIGMA_IDX] = dsig
+        if ddzeta_des is None:                     # command stale: failsafe position hold
+            dd = self._position_hold(zeta, zd.dq_hat)
+            status |= STATUS_FAILSAFE_HOLD
+        else:
+            self.holding = False
+            dd = np.asarray(ddzeta_des, dtype=float)
+        dd_ok = dd.shape == (6,) and bool(np.isfinite(dd).all())
         if dd_ok:
             tau_z = zd.command(dd)                                        # eq:tau (zeta)
             sig_r = self.sigma_ref.step(tau_z, float(q[3]))               # eq:sigmad
@@ -450,6 +550,9 @@ class DObStage:
         self._apply(self.u, B)
         self.tau_dis_hat[ZETA_IDX] = zd.tau_dis_hat
         self.tau_dis_hat[SIGMA_IDX] = sd.tau_dis_hat
+        if self.faults != faults0:
+            status |= STATUS_HOLD
+        self.status = status
         return self.u, self.tau, self.tau_dis_hat
 
     # state vector: [q_last, zeta DOb, sigma DOb, reference filter]

@@ -1,104 +1,178 @@
 """Impedance controller node: measurement + reference + contact-wrench estimate -> joint acceleration
 command (eq:xe_des, eq:qdd_des). A thin adapter around `quadmanip_control.controller.ImpedanceStage`.
 
-Lockstep (parameter `clock: lockstep`): tick k is computed once the measurement of tick k, the
-reference of tick k and the estimate of tick k-1 have all arrived (architecture guide, section 2).
-Realtime: computed on each measurement with the newest reference and estimate; an estimate older
-than `estimate_timeout` [s] is replaced by a zero wrench and flagged (status bit 8, degraded).
+Every input goes through an `InputGuard` (finite, documented bounds, increasing ticks; the reference
+also inside the workspace box `workspace_min`/`workspace_max`); a rejected message is counted and
+dropped. Failsafes (docs/integration.md, "Failsafe chain"), decided by the watchdogs of
+`quadmanip_model.supervision` and carried out by the stage:
+
+- lockstep (parameter `clock: lockstep`): tick k is computed once the measurement of tick k, the
+  reference of tick k and the estimate of tick k-1 have all arrived (architecture guide, section 2).
+  An input the tick has waited for longer than `lockstep_timeout` [s, wall] trips and latches: from
+  then on ticks are computed at once without it, until it arrives again.
+- realtime: computed on each measurement with the newest reference and estimate; an input older than
+  its `*_timeout` [s] counts as stale.
+- measurement stale: the last command is held (status HOLD | MEASUREMENT_STALE, diagnostics ERROR);
+  reference stale: the last good pose is held at rest (REFERENCE_STALE, WARN); estimate stale: a zero
+  contact wrench is used (ESTIMATE_STALE, WARN).
 """
 from __future__ import annotations
 
 import sys
+import time
 
-import numpy as np
 from rclpy.node import Node
 
 from quadmanip_control.controller import Controller
+from quadmanip_model.supervision import STATUS_ESTIMATE_STALE, STATUS_REFERENCE_STALE
 from quadmanip_msgs.msg import EnvironmentEstimate, JointAccelCommand, Measurement, TaskReference
 from quadmanip_ros import convert, topics
-from quadmanip_ros.parameters import DeclaredParams
+from quadmanip_ros import diagnostics as diag
+from quadmanip_ros.parameters import DeclaredParams, box, choice, positive
 from quadmanip_ros.readiness import ReadinessAnnouncer
 from quadmanip_ros.spin import Stopper, run_nodes
 from quadmanip_ros.stamps import stamp_ns
-from quadmanip_ros.tickbuffer import TickJoin
+from quadmanip_ros.supervised import (CHI_MAX, DCHI_MAX, DDCHI_MAX, LOCKSTEP_TIMEOUT, Q_MAX, REALTIME_TIMEOUT,
+                                      WRENCH_MAX, LoopStats, SupervisedInputs, make_guard)
 
-STATUS_DAMPED = 4
-STATUS_ESTIMATE_STALE = 8
+TIMEOUTS = {"measurement": "measurement_timeout", "reference": "reference_timeout", "estimate": "estimate_timeout"}
+WORKSPACE_MIN = [-5.0, -5.0, 0.05]
+WORKSPACE_MAX = [5.0, 5.0, 5.0]
 
 
 class ImpedanceNode(Node):
     def __init__(self, stopper: Stopper, name: str = "impedance", namespace: str = topics.NAMESPACE, **kw):
         super().__init__(name, namespace=namespace, **kw)
-        self.decl = DeclaredParams(self, ["robot", "control"], runtime=(
-            "control.impedance.stiffness", "control.impedance.damping"),
-            extra={"clock": "lockstep", "estimate_timeout": 0.05, "graph_recorder": False})
-        self.clock_mode = self.decl.value("clock")
+        runtime = ("control.impedance.stiffness", "control.impedance.damping", "lockstep_timeout",
+                   "workspace_min", "workspace_max", *TIMEOUTS.values())
+        self.decl = DeclaredParams(self, ["robot", "control"], runtime=runtime, extra={
+            "clock": "lockstep", "graph_recorder": False, "lockstep_timeout": LOCKSTEP_TIMEOUT,
+            **{k: REALTIME_TIMEOUT for k in TIMEOUTS.values()},
+            "workspace_min": WORKSPACE_MIN, "workspace_max": WORKSPACE_MAX},
+            checks=[choice("clock", ("lockstep", "realtime")), positive("lockstep_timeout"),
+                    *(positive(k) for k in TIMEOUTS.values()), box("workspace_min", "workspace_max")])
+        v = self.decl.value
+        self.clock_mode = v("clock")
         self.ctrl = Controller(self.decl.params)
         self.stage = self.ctrl.impedance
         self.dt_ns = int(round(1e9 * self.ctrl.cfg.dt))
-        self.estimate_timeout_ticks = int(round(self.decl.value("estimate_timeout") / self.ctrl.cfg.dt))
         qos = topics.reliable()
         self.pub = self.create_publisher(JointAccelCommand, topics.JOINT_ACCEL_CMD.name, qos)
-        self.join = TickJoin(["meas", "ref", "est"], offsets={"est": -1})
+        guards = {
+            "measurement": make_guard("measurement", {"q": Q_MAX}),
+            "reference": make_guard("reference", {"chi": CHI_MAX, "dchi": DCHI_MAX, "ddchi": DDCHI_MAX},
+                                    {"chi": (v("workspace_min"), v("workspace_max"))}),
+            "estimate": make_guard("estimate", {"contact_wrench": WRENCH_MAX}),
+        }
+        self.inputs = SupervisedInputs(self, self.clock_mode, guards, float(v("lockstep_timeout")),
+                                       {n: float(v(k)) for n, k in TIMEOUTS.items()},
+                                       offsets={"estimate": -1}, on_poll=self._poll)
         self.create_subscription(Measurement, topics.MEASUREMENT.name, self._on_meas, qos)
         self.create_subscription(TaskReference, topics.REFERENCE.name, self._on_ref, qos)
         self.create_subscription(EnvironmentEstimate, topics.ENVIRONMENT_ESTIMATE.name, self._on_est, qos)
         self._out = JointAccelCommand()
-        self._latest_ref = None
-        self._latest_est = None
-        self.counters = {"ticks": 0, "estimate_stale": 0}
-        rec = 1 if self.decl.value("graph_recorder") else 0
+        self.stats = LoopStats(self.ctrl.cfg.dt)
+        self.counters = {"held_ticks": 0, "estimate_stale": 0, "reference_stale": 0}
+        self._period = diag.PeriodDeltas()
+        self.diag = diag.DiagnosticsTask(self, self._diagnostics)
+        rec = 1 if v("graph_recorder") else 0
         self.ready = ReadinessAnnouncer(self, [(self.pub, 1 + rec)])
 
+    # ------------------------------------------------------------------ inputs
     def _on_meas(self, m: Measurement) -> None:
-        if self.clock_mode == "lockstep":
-            self.join.put("meas", m.tick, m)
-            self._drain()
+        if not self.inputs.check("measurement", m.tick, q=m.q):
+            return
+        now = time.monotonic()
+        if self.inputs.lockstep:
+            self.inputs.join.put("measurement", m.tick, m, now)
+            self._drain(now)
         else:
-            self._compute(m, self._latest_ref, self._latest_est)
+            lat = self.inputs.latest
+            lat.put("measurement", m.tick, m, now)
+            lat.start(now)
+            est = lat.get("estimate", now)
+            self._compute(m.tick, m, lat.get("reference", now), est, lat.tripped("estimate"))
 
     def _on_ref(self, r: TaskReference) -> None:
-        if self.clock_mode == "lockstep":
-            self.join.put("ref", r.tick, r)
-            self._drain()
-        else:
-            self._latest_ref = r
+        if self.inputs.check("reference", r.tick, chi=r.chi, dchi=r.dchi, ddchi=r.ddchi):
+            self._put("reference", r.tick, r)
 
     def _on_est(self, e: EnvironmentEstimate) -> None:
-        if self.clock_mode == "lockstep":
-            self.join.put("est", e.tick, e)
-            self._drain()
+        if self.inputs.check("estimate", e.tick, contact_wrench=e.contact_wrench):
+            self._put("estimate", e.tick, e)
+
+    def _put(self, name: str, tick: int, msg) -> None:
+        now = time.monotonic()
+        if self.inputs.lockstep:
+            self.inputs.join.put(name, tick, msg, now)
+            self._drain(now)
         else:
-            self._latest_est = e
+            self.inputs.latest.put(name, tick, msg, now)
 
-    def _drain(self) -> None:
-        for _k, got in self.join.ready():
-            self._compute(got["meas"], got["ref"], got["est"])
+    def _drain(self, now: float) -> None:
+        for k, got, stale in self.inputs.join.ready(now):
+            self._compute(k, got["measurement"], got["reference"], got["estimate"], "estimate" in stale)
 
-    def _compute(self, m: Measurement, r: TaskReference | None, e: EnvironmentEstimate | None) -> None:
-        k = m.tick
-        if k == 0 or not self.stage.primed:
-            self.stage.reset(m.q)
-        status = 0
-        F = None
-        if e is not None:
-            if self.clock_mode == "realtime" and k - e.tick > self.estimate_timeout_ticks:
-                status |= STATUS_ESTIMATE_STALE
-                self.counters["estimate_stale"] += 1
-            else:
-                F = e.contact_wrench
-        ref = (r.chi, r.dchi, r.ddchi) if r is not None else (np.full(6, np.nan),) * 3
-        sing_before = self.stage.singular_count
-        dd = self.stage.step(m.q, ref, F)
-        if self.stage.singular_count != sing_before:
-            status |= STATUS_DAMPED
-        self.pub.publish(convert.joint_accel(self._out, k, stamp_ns(m.header.stamp),
-                                             dd, self.stage.ddchi_des, 0.0, status))
-        self.counters["ticks"] += 1
-        new = self.decl.take_pending()
-        if new is not None:  # between cycles: the gains that may change at run time
-            self.stage.law.S[:] = new.control.impedance.stiffness
-            self.stage.law.D[:] = new.control.impedance.damping
+    def _poll(self, now: float) -> None:
+        if self.inputs.lockstep:
+            self._drain(now)
+        else:                                        # realtime: refresh the watchdogs for diagnostics
+            for n in TIMEOUTS:
+                self.inputs.latest.stale(n, now)
+        self._apply_pending(self.decl.take_pending())
+
+    # ------------------------------------------------------------------ one tick
+    def _compute(self, k: int, m: Measurement | None, r: TaskReference | None, e: EnvironmentEstimate | None,
+                 estimate_stale: bool) -> None:
+        st = self.stage
+        if m is not None and (k == 0 or not st.primed):
+            st.reset(m.q)
+        if not st.primed:
+            return                                   # nothing measured yet: nothing to hold
+        t0 = time.perf_counter()
+        ref = (r.chi, r.dchi, r.ddchi) if r is not None else None
+        dd = st.step(m.q if m is not None else None, ref, e.contact_wrench if e is not None else None,
+                     estimate_stale=estimate_stale)
+        status = st.status
+        ns = stamp_ns(m.header.stamp) if m is not None else k * self.dt_ns
+        self.pub.publish(convert.joint_accel(self._out, k, ns, dd, st.ddchi_des, 0.0, status))
+        self.stats.record(t0)
+        c = self.counters
+        if m is None:
+            c["held_ticks"] += 1
+        if status & STATUS_ESTIMATE_STALE:
+            c["estimate_stale"] += 1
+        if status & STATUS_REFERENCE_STALE:
+            c["reference_stale"] += 1
+        self._apply_pending(self.decl.take_pending())
+
+    def _apply_pending(self, new) -> None:
+        if new is None:                              # between cycles: what may change at run time
+            return
+        v = self.decl.value
+        self.stage.law.S[:] = new.control.impedance.stiffness
+        self.stage.law.D[:] = new.control.impedance.damping
+        self.inputs.set_timeouts(float(v("lockstep_timeout")), {n: float(v(k)) for n, k in TIMEOUTS.items()})
+        self.inputs.guards["reference"].set_box("chi", v("workspace_min"), v("workspace_max"))
+
+    # ------------------------------------------------------------------ diagnostics
+    def _diagnostics(self):
+        p = self._period
+        p.begin(time.monotonic())
+        vals = {"clock": self.clock_mode, **self.stats.counters(), **self.counters, **self.inputs.counters()}
+        vals["rate_hz"] = p.rate("ticks", self.stats.ticks)
+        errors, warnings = [], []
+        if self.inputs.tripped("measurement"):
+            errors.append("measurement stale: holding the last command")
+        if self.inputs.tripped("reference"):
+            warnings.append("reference stale: holding the last good pose")
+        if self.inputs.tripped("estimate"):
+            warnings.append("estimate stale: zero contact wrench (degraded)")
+        rej = p.delta("rejected", self.inputs.rejected_total())
+        if rej:
+            warnings.append(f"{int(rej)} input(s) rejected in the last period")
+        level, msg = diag.level_of(errors, warnings)
+        return level, msg, vals
 
 
 def main(args=None) -> int:

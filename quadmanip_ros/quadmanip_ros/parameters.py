@@ -10,11 +10,17 @@ Run-time changes: only keys listed as `runtime` are writable. A change is valida
 (the full tree must still build a `Params`), refused with a message naming the key, the value and the
 allowed range, and otherwise *staged*: the node applies it between cycles by calling
 :meth:`DeclaredParams.take_pending` at a tick boundary. Nothing reads ROS parameters inside the loop.
+
+Node-specific keys (``extra``, e.g. watchdog timeouts) may carry ``checks``: functions of the whole
+candidate {key: value} returning an error message (key, value, allowed range) or None. They run at
+start-up (a violation raises `ParameterError`: the node refuses to start) and on every run-time
+change (refused with that message). `positive`, `nonnegative`, `choice` and `box` build them.
 """
 from __future__ import annotations
 
+import math
 import threading
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Mapping, Sequence
 
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, ParameterType, SetParametersResult
 from rclpy.node import Node
@@ -39,12 +45,67 @@ def _ros_value(value):
     raise TypeError(f"unsupported parameter value {value!r}")
 
 
+Check = Callable[[Mapping], "str | None"]
+
+
+def _number(v) -> float | None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return None
+    return float(v)
+
+
+def positive(key: str, unit: str = "s") -> Check:
+    """``key`` must be a finite number > 0 (e.g. a timeout)."""
+    def check(flat: Mapping) -> str | None:
+        v = flat.get(key)
+        x = _number(v)
+        if x is None or not math.isfinite(x) or not x > 0.0:
+            return f"parameter {key!r} = {v!r}: must be finite and > 0 [{unit}] (allowed range (0, inf))"
+        return None
+    return check
+
+
+def nonnegative(key: str, unit: str = "s") -> Check:
+    def check(flat: Mapping) -> str | None:
+        v = flat.get(key)
+        x = _number(v)
+        if x is None or not math.isfinite(x) or not x >= 0.0:
+            return f"parameter {key!r} = {v!r}: must be finite and >= 0 [{unit}] (allowed range [0, inf))"
+        return None
+    return check
+
+
+def choice(key: str, options: Sequence[str]) -> Check:
+    def check(flat: Mapping) -> str | None:
+        v = flat.get(key)
+        if v not in options:
+            return f"parameter {key!r} = {v!r}: must be one of {list(options)}"
+        return None
+    return check
+
+
+def box(lo_key: str, hi_key: str, n: int = 3, unit: str = "m") -> Check:
+    """Two vectors of ``n`` finite numbers with lo < hi elementwise (e.g. a workspace box)."""
+    def check(flat: Mapping) -> str | None:
+        lo, hi = flat.get(lo_key), flat.get(hi_key)
+        for key, v in ((lo_key, lo), (hi_key, hi)):
+            vals = list(v) if isinstance(v, (list, tuple)) or hasattr(v, "tolist") else None
+            if vals is None or len(vals) != n or any(_number(x) is None or not math.isfinite(float(x)) for x in vals):
+                return f"parameter {key!r} = {v!r}: must be {n} finite numbers [{unit}]"
+        if not all(float(a) < float(b) for a, b in zip(lo, hi)):
+            return (f"parameters {lo_key!r} = {list(lo)!r}, {hi_key!r} = {list(hi)!r}: "
+                    f"need {lo_key} < {hi_key} on every axis [{unit}]")
+        return None
+    return check
+
+
 class DeclaredParams:
     """The declared parameters of one node and the `Params` they build."""
 
     def __init__(self, node: Node, sections: Sequence[str], runtime: Iterable[str] = (), defaults_file=None,
-                 extra: dict | None = None):
+                 extra: dict | None = None, checks: Sequence[Check] = (), descriptions: Mapping[str, str] | None = None):
         self._node = node
+        self._checks = list(checks)
         self._lock = threading.Lock()
         self._pending: Params | None = None
         self._runtime = set(runtime)
@@ -75,14 +136,23 @@ class DeclaredParams:
             self._keys.append(key)
         # Keys the file does not have but the node was told about (e.g. node-specific settings).
         for key, value in (extra or {}).items():
+            if key in self._keys:   # the parameter file has it already (e.g. a scenario override)
+                continue
             if isinstance(value, int) and not isinstance(value, bool):
                 ros_value, ros_type = value, ParameterType.PARAMETER_INTEGER
             else:
                 ros_value, ros_type = _ros_value(value)
-            node.declare_parameter(key, ros_value, ParameterDescriptor(
-                name=key, type=ros_type, read_only=key not in self._runtime))
+            try:
+                node.declare_parameter(key, ros_value, ParameterDescriptor(
+                    name=key, type=ros_type, read_only=key not in self._runtime,
+                    description=(descriptions or {}).get(key, "")))
+            except Exception as exc:  # wrong type in the user's params file / -p
+                raise ParameterError(f"parameter {key!r} (default {value!r}); refused: {exc}") from None
             self._keys.append(key)
         self._flat = {k: node.get_parameter(k).value for k in self._keys}
+        error = self._check(self._flat)
+        if error:
+            raise ParameterError(error)
         self.params = self._build(self._flat)
         node.add_on_set_parameters_callback(self._on_set)
 
@@ -103,6 +173,9 @@ class DeclaredParams:
             if p.name not in self._runtime:
                 return SetParametersResult(successful=False, reason=f"parameter {p.name!r} is read-only at run time")
             candidate[p.name] = list(p.value) if isinstance(p.value, (list, tuple)) or hasattr(p.value, "tolist") else p.value
+        error = self._check(candidate)
+        if error:
+            return SetParametersResult(successful=False, reason=error)
         try:
             new = self._build(candidate)
         except ParameterError as exc:
@@ -111,6 +184,13 @@ class DeclaredParams:
             self._flat = candidate
             self._pending = new
         return SetParametersResult(successful=True)
+
+    def _check(self, flat: Mapping) -> str | None:
+        for check in self._checks:
+            error = check(flat)
+            if error:
+                return error
+        return None
 
     def take_pending(self) -> Params | None:
         """The validated new `Params` if a run-time change is waiting, else None (call between cycles)."""

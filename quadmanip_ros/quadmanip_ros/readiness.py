@@ -12,6 +12,10 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from std_msgs.msg import String
 
 READY_TOPIC = "ready"
+#: the plant's end of a lockstep run ("complete"): the other nodes stop releasing ticks by timeout,
+#: since no measurement will come any more (transient-local: a late joiner still learns it)
+RUN_STATE_TOPIC = "run_state"
+RUN_COMPLETE = "complete"
 READY_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=20, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
 

@@ -1,5 +1,6 @@
 """Plant node in lockstep: one measurement per tick, never a tick without a command, and a missing
-command becomes a reported fault (exit code 3) within the timeout instead of a hang."""
+command becomes a reported fault (exit code 3) within the timeout instead of a hang (policy
+``command_failsafe: end``; the default ``hold`` policy is tested in tests/test_watchdog_nodes.py)."""
 from __future__ import annotations
 
 import os
@@ -44,7 +45,7 @@ def test_lockstep_one_measurement_per_command_then_timeout_fault():
     answer_until = 150          # answer ticks 0..149, then go silent
     timeout_s = 1.0
     plant = _start_plant(env, "-p", "duration:=0.5", "-p", f"command_timeout:={timeout_s}",
-                         "-p", "wait_for_subscribers:=1")
+                         "-p", "wait_for_subscribers:=1", "-p", "command_failsafe:=end")
     saved = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
     os.environ.update(ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"], ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     ctx = Context()
