@@ -36,10 +36,14 @@ from typing import Any, Callable
 
 from .scenario import ScenarioError, load
 
-SCHEMA = 1
+SCHEMA = 2
 DEPLOY_ORDER = ("aircraft", "processes", "single")
-# targets of issue 9 (real-time factors)
+# targets of issue 9: real-time factors (lockstep, recording every topic) ...
 TARGETS = {"engine": 20.0, "aircraft": 2.0, "processes": 1.0, "single": 5.0}
+# ... realtime aircraft at 1 kHz with the recorder ...
+RT_TARGETS = {"missed_fraction": 0.001, "latency_p99_us": 800.0, "lost": 0}
+# ... and the soak of issue 10 (10 min realtime): memory growth of every process
+SOAK_TARGET_GROWTH_PCT = 5.0
 # per-tick timers of core_timings (µs)
 CORE_KEYS = ("plant_step", "plant_measure", "plant_truth", "impedance", "dob", "estimator",
              "msg_fill", "msg_serialise", "bag_write")
@@ -192,12 +196,141 @@ def aba_yardstick(eng, calls: int = 2000) -> float:
     return statistics.median(batches)
 
 
+# ---------------------------------------------------------------------------------------- processes
+def _children() -> dict[int, str]:
+    """Child processes of this one (the runner's recorder and node containers): pid -> name."""
+    me = os.getpid()
+    out = {}
+    for d in pathlib.Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+            if int(stat[stat.rindex(")") + 2:].split()[1]) != me:
+                continue
+            argv = (d / "cmdline").read_bytes().split(b"\0")
+        except (OSError, ValueError, IndexError):
+            continue
+        args = [a.decode(errors="replace") for a in argv if a]
+        if "quadmanip_bringup.recorder_node" in args:
+            out[int(d.name)] = "recorder"
+        elif "quadmanip_bringup.container" in args:
+            i = args.index("quadmanip_bringup.container") + 1
+            names = []
+            while i < len(args) and args[i] not in ("--", "--ros-args"):
+                names.append(args[i])
+                i += 1
+            out[int(d.name)] = "+".join(names)
+    return out
+
+
+class ProcSampler:
+    """Samples, every ``period_s`` on a thread, the CPU seconds (utime + stime) and the resident set
+    (VmRSS) of every child process of the bench: (wall time.time(), cpu_s, rss_kB) per process name."""
+
+    def __init__(self, period_s: float = 0.5):
+        import threading
+        self.period_s = period_s
+        self.samples: dict[str, list[tuple[float, float, int]]] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._hz = os.sysconf("SC_CLK_TCK")
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            now = time.time()
+            for pid, name in _children().items():
+                try:
+                    stat = pathlib.Path(f"/proc/{pid}/stat").read_text()
+                    f = stat[stat.rindex(")") + 2:].split()
+                    cpu = (int(f[11]) + int(f[12])) / self._hz
+                    rss = 0
+                    for line in pathlib.Path(f"/proc/{pid}/status").read_text().splitlines():
+                        if line.startswith("VmRSS:"):
+                            rss = int(line.split()[1])
+                            break
+                except (OSError, ValueError, IndexError):
+                    continue
+                self.samples.setdefault(name, []).append((now, cpu, rss))
+            self._stop.wait(self.period_s)
+
+    def summary(self, t0: float | None, t1: float | None, warmup_s: float = 0.0) -> dict[str, Any]:
+        """Per process, over the wall window [t0, t1] (the tick loop): ``cpu_cores`` (CPU seconds per
+        wall second, 1.0 = one core busy), ``rss_kb_start``/``end``/``max`` and ``rss_growth_pct``
+        from the first sample at least ``warmup_s`` into the window to the last one."""
+        out = {}
+        for name, ss in self.samples.items():
+            win = [x for x in ss if (t0 is None or x[0] >= t0) and (t1 is None or x[0] <= t1)]
+            if len(win) < 2:
+                continue
+            a, b = win[0], win[-1]
+            base = next((x for x in win if x[0] >= a[0] + warmup_s), a)
+            out[name] = {"cpu_cores": (b[1] - a[1]) / max(b[0] - a[0], 1e-9),
+                         "rss_kb_start": base[2], "rss_kb_end": b[2], "rss_kb_max": max(x[2] for x in win),
+                         "rss_growth_pct": 100.0 * (b[2] - base[2]) / max(base[2], 1), "samples": len(win)}
+        return out
+
+
 # ---------------------------------------------------------------------------------------- ROS graph
 _LOG_T = re.compile(r"\[(\d+\.\d+)\]")
+# A variant of the ROS graph: the executor of every node process (QUADMANIP_EXECUTOR) and the
+# Fast DDS publication mode (RMW_FASTRTPS_PUBLICATION_MODE), both set explicitly for each run.
+VARIANTS = {
+    "baseline": {"QUADMANIP_EXECUTOR": "single", "RMW_FASTRTPS_PUBLICATION_MODE": "ASYNCHRONOUS"},
+    "events": {"QUADMANIP_EXECUTOR": "events", "RMW_FASTRTPS_PUBLICATION_MODE": "ASYNCHRONOUS"},
+    "lean": {"QUADMANIP_EXECUTOR": "lean", "RMW_FASTRTPS_PUBLICATION_MODE": "ASYNCHRONOUS"},
+    "lean_sync": {"QUADMANIP_EXECUTOR": "lean", "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS"},
+    "single_sync": {"QUADMANIP_EXECUTOR": "single", "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS"},
+}
+BASELINE = "baseline"
+DEFAULT_VARIANTS = ("baseline", "events", "lean", "lean_sync")
+REALTIME_VARIANTS = ("baseline", "lean_sync")
+SOAK_VARIANT = "lean_sync"
+# loop hops: (name, from topic, to topic, tick offset of 'to' relative to 'from')
+HOPS = (("impedance: measurement -> joint_accel_cmd", "/quadmanip/sim/measurement",
+         "/quadmanip/control/joint_accel_cmd", 0),
+        ("dob: joint_accel_cmd -> actuator_cmd", "/quadmanip/control/joint_accel_cmd",
+         "/quadmanip/control/actuator_cmd", 0),
+        ("ftrls: dob -> estimation/environment", "/quadmanip/control/dob", "/quadmanip/estimation/environment", 0),
+        ("reference: measurement k -> reference k+1", "/quadmanip/sim/measurement", "/quadmanip/reference", 1),
+        ("plant: actuator_cmd k -> measurement k+1", "/quadmanip/control/actuator_cmd",
+         "/quadmanip/sim/measurement", 1),
+        ("sensor to actuator: measurement -> actuator_cmd", "/quadmanip/sim/measurement",
+         "/quadmanip/control/actuator_cmd", 0))
 
 
-def _plant_loop_wall(logdir: pathlib.Path) -> float | None:
-    """Wall seconds from 'graph ready' to 'scenario complete' in the plant's log (rclpy log stamps)."""
+def _qstats(values) -> dict[str, float]:
+    if not len(values):
+        return {"n": 0}
+    import numpy as np
+    v = np.asarray(values, dtype=float)
+    return {"n": int(v.size), "p50": float(np.percentile(v, 50)), "p90": float(np.percentile(v, 90)),
+            "p99": float(np.percentile(v, 99)), "max": float(v.max()), "mean": float(v.mean())}
+
+
+def _log_lines(logdir: pathlib.Path, prefix: str) -> list[tuple[str, Any]]:
+    """(process log name, JSON payload) of every ``PREFIX {json}`` line of the run's logs."""
+    out = []
+    for log in sorted(logdir.glob("*.log")):
+        for line in log.read_text(errors="replace").splitlines():
+            if line.startswith(prefix + " "):
+                try:
+                    out.append((log.stem, json.loads(line.split(" ", 1)[1])))
+                except ValueError:
+                    pass
+    return out
+
+
+def _plant_loop_window(logdir: pathlib.Path) -> tuple[float | None, float | None]:
+    """Wall time (rclpy log stamps) of 'graph ready' and 'scenario complete' in the plant's log."""
     for log in sorted(logdir.glob("*.log")):
         if not log.name.startswith("plant"):
             continue
@@ -210,76 +343,191 @@ def _plant_loop_wall(logdir: pathlib.Path) -> float | None:
                 t_start = float(m.group(1))
             elif "scenario complete" in line:
                 t_end = float(m.group(1))
-        if t_start is not None and t_end is not None:
-            return t_end - t_start
-    return None
+        return t_start, t_end
+    return None, None
 
 
-def ros_rtf(scenario, deploy: str, workdir: pathlib.Path, record: bool = True,
-            executor: str | None = None) -> dict[str, Any]:
-    """One lockstep ROS-graph run; ``executor`` (QUADMANIP_EXECUTOR of the node processes) or the default."""
+def _plant_loop_wall(logdir: pathlib.Path) -> float | None:
+    t0, t1 = _plant_loop_window(logdir)
+    return t1 - t0 if t0 is not None and t1 is not None else None
+
+
+def bag_hops(bag: pathlib.Path, dt_ns: int, realtime: bool, ticks: int | None = None) -> dict[str, Any]:
+    """Per-hop latency [µs] from the bag: each message's tick from its header stamp (k dt: every loop
+    message starts with a std_msgs/Header or a builtin Time, read from the CDR bytes at offset 4), its
+    DDS source timestamp (the publisher's wall clock at publish) and, in realtime (log time = the
+    recorder's wall clock), the recorder's receive time. A hop = publish of 'to' tick k (+offset) -
+    publish of 'from' tick k: transport + take + compute of the next stage."""
+    import struct
+
+    from mcap.reader import make_reader
+
+    from .bagfile import BagReader
+
+    pub: dict[str, dict[int, int]] = {}
+    recv: dict[str, list[int]] = {}
+    unpack = struct.Struct("<iI").unpack_from
+    for path in BagReader(bag).paths:
+        with open(path, "rb") as f:
+            for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
+                topic = channel.topic
+                if topic == "/diagnostics":
+                    continue
+                sec, nsec = unpack(message.data, 4)
+                k = (sec * 1_000_000_000 + nsec) // dt_ns
+                pub.setdefault(topic, {})[k] = message.publish_time
+                if realtime:
+                    recv.setdefault(topic, []).append((message.log_time - message.publish_time) / 1e3)
+    hops = {}
+    for name, a, b, off in HOPS:
+        pa, pb = pub.get(a, {}), pub.get(b, {})
+        hops[name] = _qstats([(pb[k + off] - t) / 1e3 for k, t in pa.items() if k + off in pb])
+    out: dict[str, Any] = {"hops_us": hops}
+    if ticks is not None:   # distinct ticks of the run (0 .. ticks-1) in the bag, per topic
+        out["ticks_in_bag"] = {t: sum(1 for k in v if 0 <= k < ticks) for t, v in pub.items()}
+    if realtime:
+        out["recorder_receive_us"] = {t: _qstats(v) for t, v in recv.items()}
+    return out
+
+
+def ros_run(scenario, deploy: str, workdir: pathlib.Path, record: bool = True, variant: str = BASELINE,
+            clock: str = "lockstep", sample_s: float = 0.5, hops: bool = True,
+            rss_warmup_s: float = 0.0, recorder_nice: int | None = None) -> dict[str, Any]:
+    """One ROS-graph run (``runner.run_ros``) with the environment of ``variant`` for every process."""
     from .runner import RunError, run_ros
 
-    out = workdir / f"ros-{deploy}-{executor or 'default'}"
+    env = VARIANTS[variant]
+    out = workdir / f"ros-{clock}-{deploy}-{variant}-{'rec' if record else 'norec'}"
+    base = {"variant": variant, "executor": env["QUADMANIP_EXECUTOR"],
+            "publication_mode": env["RMW_FASTRTPS_PUBLICATION_MODE"], "clock": clock, "record": record,
+            "deploy": deploy, "recorder_nice": (10 if clock == "realtime" else 0) if recorder_nice is None
+            else recorder_nice}
     t0 = time.monotonic()
-    saved = os.environ.get("QUADMANIP_EXECUTOR")
-    if executor:
-        os.environ["QUADMANIP_EXECUTOR"] = executor
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    sampler = ProcSampler(sample_s)
     try:
-        res = run_ros(scenario, out, deploy=deploy, record=record)
+        with sampler:
+            res = run_ros(scenario, out, deploy=deploy, record=record, clock=clock, recorder_nice=recorder_nice)
     except (RunError, OSError, ValueError) as exc:
         msg = str(exc).strip().splitlines()
-        return {"available": False, "record": record, "executor": executor or "default",
-                "error": (msg[0] if msg else type(exc).__name__)[:300],
-                "error_tail": "\n".join(msg[-8:])[-2000:], "wall_s": time.monotonic() - t0}
+        failed = {**base, "available": False, "error": (msg[0] if msg else type(exc).__name__)[:300],
+                  "error_tail": "\n".join(msg[-8:])[-2000:], "wall_s": time.monotonic() - t0}
+        rt = [v for _, v in _log_lines(out / "logs", "REALTIME_STATS")] if (out / "logs").is_dir() else []
+        if rt:   # a realtime run that faulted: its counters up to the fault
+            failed["realtime"] = rt[-1]
+        t_start, t_end = _plant_loop_window(out / "logs") if (out / "logs").is_dir() else (None, None)
+        failed["processes"] = sampler.summary(t_start, t_end)
+        shutil.rmtree(out, ignore_errors=True)
+        return failed
     finally:
-        if saved is None:
-            os.environ.pop("QUADMANIP_EXECUTOR", None)
-        else:
-            os.environ["QUADMANIP_EXECUTOR"] = saved
-    loop = _plant_loop_wall(out / "logs")
-    shutil.rmtree(out, ignore_errors=True)
-    d = {"available": True, "record": record, "executor": executor or "default",
-         "sim_s": scenario.duration, "wall_s": res["wall_s"],
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    logs = out / "logs"
+    t_start, t_end = _plant_loop_window(logs)
+    loop = t_end - t_start if t_start is not None and t_end is not None else None
+    d = {**base, "available": True, "sim_s": scenario.duration, "wall_s": res["wall_s"],
          "real_time_factor": scenario.duration / res["wall_s"], "loop_wall_s": loop,
-         "loop_real_time_factor": (scenario.duration / loop) if loop else None}
+         "loop_real_time_factor": (scenario.duration / loop) if loop else None,
+         "processes": sampler.summary(t_start, t_end, rss_warmup_s)}
+    published: dict[str, int] = {}
+    for _, counts in _log_lines(logs, "PUBLISHED"):
+        for t, n in counts.items():
+            published[t] = published.get(t, 0) + int(n)
+    d["published"] = published
+    stats = {}
+    for _, st in _log_lines(logs, "EXECUTOR_STATS"):
+        stats.update(st)
+    if stats:
+        ticks = max(scenario.ticks, 1)
+        d["executor_stats"] = {n: {"callback_us_per_tick": v["callback_us"] / ticks,
+                                   "take_us_per_tick": v["take_us"] / ticks,
+                                   "takes_per_tick": v["takes"] / ticks} for n, v in stats.items()}
+    rt = [v for _, v in _log_lines(logs, "REALTIME_STATS")]
+    if rt:
+        d["realtime"] = rt[-1]
     rec = res.get("recorder") or {}
     if rec:
-        ticks = int(round(scenario.duration * scenario.params.sensors.rate))
+        ticks = scenario.ticks
         received = rec.get("received") or {}
+        written = rec.get("written") or {}
         d["recorder_received"] = received
-        d["recorder_missing"] = {t: ticks - n for t, n in received.items()
-                                 if t != "/diagnostics" and n < ticks}
+        d["recorder_missing"] = {t: ticks - n for t, n in received.items() if t != "/diagnostics" and n < ticks}
+        d["published_minus_written"] = {t: published.get(t, 0) - int(written.get(t, 0)) for t in written
+                                        if t != "/diagnostics"}
+        try:
+            h = bag_hops(out, int(round(1e9 / scenario.params.sensors.rate)), clock == "realtime", ticks)
+        except Exception as exc:  # a bench figure, never a failure of the run
+            d["hops_error"] = f"{type(exc).__name__}: {exc}"
+        else:
+            # lost = messages of the run's ticks that were published but are not in the bag (a node
+            # may publish after the scenario's end, e.g. a watchdog's failsafe output: not a loss)
+            inbag = h.pop("ticks_in_bag")
+            d["recorder_lost"] = {t: min(published.get(t, 0), ticks) - inbag.get(t, 0) for t in written
+                                  if t != "/diagnostics"}
+            d["recorder_lost_total"] = int(sum(d["recorder_lost"].values()))
+            if hops:
+                d.update(h)
+    shutil.rmtree(out, ignore_errors=True)
     return d
 
 
 # ---------------------------------------------------------------------------------------- the bench
 def run_bench(quick: bool = False, deploys=DEPLOY_ORDER, engine_duration: float | None = None,
-              ros_duration: float | None = None, scenario_name: str = "paper", log=print) -> dict[str, Any]:
+              ros_duration: float | None = None, scenario_name: str = "paper", log=print,
+              variants=DEFAULT_VARIANTS, realtime_variants=REALTIME_VARIANTS,
+              realtime_duration: float | None = None, soak_duration: float | None = None,
+              engine: bool = True, realtime_no_record: bool = True, soak_clock: str = "realtime") -> dict[str, Any]:
     engine_duration = engine_duration or (3.0 if quick else 30.0)
     ros_duration = ros_duration or (2.0 if quick else 10.0)
+    realtime_duration = realtime_duration or (5.0 if quick else 60.0)
     sc_engine = load(scenario_name, [f"duration={engine_duration}"])
     sc_ros = load(scenario_name, [f"duration={ros_duration}"])
     result: dict[str, Any] = {
         "schema": SCHEMA, "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "quick": quick, "git": _git_commit(), "machine": machine_info(),
         "scenario": {"name": sc_engine.name, "seed": sc_engine.seed, "engine_duration_s": engine_duration,
-                     "ros_duration_s": ros_duration}}
+                     "ros_duration_s": ros_duration, "realtime_duration_s": realtime_duration,
+                     "soak_duration_s": soak_duration, "soak_clock": soak_clock if soak_duration else None},
+        "variants": {v: VARIANTS[v] for v in dict.fromkeys((*variants, *realtime_variants))}}
     work = pathlib.Path(tempfile.mkdtemp(prefix="quadmanip-bench-"))
     try:
-        log(f"bench: engine, no recording ({engine_duration:g} s sim)")
-        result["engine"] = {"no_record": engine_rtf(sc_engine, False, work)}
-        log(f"bench: engine, recording ({engine_duration:g} s sim)")
-        result["engine"]["record"] = engine_rtf(sc_engine, True, work)
-        log("bench: per-core timings (recording engine run with timers)")
-        result["cores_us"] = core_timings(sc_engine, work)
-        result["ros"] = {}
-        result["ros_events"] = {}
+        if engine:
+            log(f"bench: engine, no recording ({engine_duration:g} s sim)")
+            result["engine"] = {"no_record": engine_rtf(sc_engine, False, work)}
+            log(f"bench: engine, recording ({engine_duration:g} s sim)")
+            result["engine"]["record"] = engine_rtf(sc_engine, True, work)
+            log("bench: per-core timings (recording engine run with timers)")
+            result["cores_us"] = core_timings(sc_engine, work)
+        lock: dict[str, dict] = {v: {} for v in variants}
         for d in deploys:
-            log(f"bench: ROS graph lockstep, deploy {d}, recorder on ({ros_duration:g} s sim), default executor")
-            result["ros"][d] = ros_rtf(sc_ros, d, work)
-            log(f"bench: ROS graph lockstep, deploy {d}, recorder on, QUADMANIP_EXECUTOR=events")
-            result["ros_events"][d] = ros_rtf(sc_ros, d, work, executor="events")
+            for record in (True, False):
+                for v in variants:   # interleaved: the variants of one case follow each other
+                    log(f"bench: lockstep {d}, recorder {'on' if record else 'off'}, {v} "
+                        f"({ros_duration:g} s sim)")
+                    lock[v].setdefault(d, {})["record" if record else "no_record"] = \
+                        ros_run(sc_ros, d, work, record, v)
+        if deploys:
+            result["lockstep"] = lock
+        if realtime_variants:
+            sc_rt = load(scenario_name, [f"duration={realtime_duration}"])
+            result["realtime"] = {}
+            for v in realtime_variants:
+                log(f"bench: realtime aircraft, recorder on, {v} ({realtime_duration:g} s)")
+                result["realtime"][v] = ros_run(sc_rt, "aircraft", work, True, v, clock="realtime")
+            if realtime_no_record:
+                result["realtime_no_record"] = {}
+                for v in realtime_variants:
+                    log(f"bench: realtime aircraft, recorder off, {v} ({realtime_duration:g} s)")
+                    result["realtime_no_record"][v] = ros_run(sc_rt, "aircraft", work, False, v, clock="realtime")
+        if soak_duration:
+            sc_soak = load(scenario_name, [f"duration={soak_duration}"])
+            log(f"bench: soak, {soak_clock} aircraft, recorder on, {SOAK_VARIANT} ({soak_duration:g} s sim)")
+            result["soak"] = ros_run(sc_soak, "aircraft", work, True, SOAK_VARIANT, clock=soak_clock,
+                                     sample_s=5.0, hops=False, rss_warmup_s=min(60.0, soak_duration / 10))
     finally:
         shutil.rmtree(work, ignore_errors=True)
     result["machine"]["loadavg_end"] = list(os.getloadavg())
@@ -287,21 +535,89 @@ def run_bench(quick: bool = False, deploys=DEPLOY_ORDER, engine_duration: float 
     return result
 
 
+def _lock_rtf(v: dict | None) -> float | None:
+    if not v or not v.get("available"):
+        return None
+    return v.get("loop_real_time_factor") or v.get("real_time_factor")
+
+
 def targets(r: dict[str, Any]) -> dict[str, Any]:
-    t = {"engine": {"target": TARGETS["engine"], "measured": r["engine"]["no_record"]["real_time_factor"]}}
-    for d, v in r.get("ros", {}).items():
-        meas = v.get("loop_real_time_factor") or v.get("real_time_factor") if v.get("available") else None
-        ev = r.get("ros_events", {}).get(d, {})
-        t[d] = {"target": TARGETS.get(d), "measured": meas,
-                "measured_events": (ev.get("loop_real_time_factor") or ev.get("real_time_factor"))
-                if ev.get("available") else None}
+    """Issue 9's targets against each variant measured in this run."""
+    t: dict[str, Any] = {}
+    if "engine" in r:
+        t["engine"] = {"target": TARGETS["engine"], "measured": r["engine"]["no_record"]["real_time_factor"]}
+    for variant, per in r.get("lockstep", {}).items():
+        for d, cases in per.items():
+            e = t.setdefault(d, {"target": TARGETS.get(d), "measured": {}})
+            e["measured"][variant] = _lock_rtf(cases.get("record"))
     for v in t.values():
-        v["reached"] = bool(v["measured"] is not None and v["target"] is not None and v["measured"] >= v["target"])
+        m = v["measured"]
+        vals = [x for x in (m.values() if isinstance(m, dict) else [m]) if x is not None]
+        v["reached"] = bool(vals and v["target"] is not None and max(vals) >= v["target"])
+    for variant, run in r.get("realtime", {}).items():   # recorder on: the target's case
+        rt = run.get("realtime") or {}
+        lat = rt.get("latency_us") or {}
+        lost = run.get("recorder_lost_total")
+        e = {"missed_fraction": rt.get("missed_fraction"), "latency_p99_us": lat.get("p99"), "lost": lost}
+        e["reached"] = bool(run.get("available") and rt and rt["missed_fraction"] <= RT_TARGETS["missed_fraction"]
+                            and lat.get("p99") is not None and lat["p99"] <= RT_TARGETS["latency_p99_us"]
+                            and lost == 0)
+        t.setdefault("realtime", {"target": RT_TARGETS, "measured": {}})["measured"][variant] = e
+    if "soak" in r:
+        s = r["soak"]
+        growth = max((p["rss_growth_pct"] for p in (s.get("processes") or {}).values()), default=None)
+        t["soak"] = {"target": {"rss_growth_pct": SOAK_TARGET_GROWTH_PCT, "lost": 0},
+                     "measured": {"rss_growth_pct_max": growth, "lost": s.get("recorder_lost_total")}}
+        t["soak"]["reached"] = bool(s.get("available") and growth is not None and growth <= SOAK_TARGET_GROWTH_PCT
+                                    and s.get("recorder_lost_total") == 0)
     return t
 
 
 def _f(x, fmt="{:.2f}") -> str:
     return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else fmt.format(x)
+
+
+def _proc_cells(run: dict) -> str:
+    ps = run.get("processes") or {}
+    return ", ".join(f"{n} {p['cpu_cores']:.2f}" for n, p in sorted(ps.items())) or "n/a"
+
+
+def _realtime_md(r: dict[str, Any], key: str, label: str) -> list[str]:
+    rts = r.get(key) or {}
+    s = r["scenario"]
+    lines: list[str] = []
+    if rts:
+        lines += [f"## ROS graph, realtime 1 kHz, `aircraft`, recorder {label} ({s['realtime_duration_s']:g} s)", "",
+                  "Missed: ticks stepped before the command answering that tick's measurement had arrived. "
+                  "Latency: measurement publish -> command received, at the plant (µs). Lost: published - "
+                  "written to the bag, 1 kHz topics.", "",
+                  "| variant | ticks | missed | latency p50 | p99 | max | timer period p99 | plant µs/tick p50 "
+                  "| lost | CPU (cores) | target |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for v, run in rts.items():
+            rt = run.get("realtime") or {}
+            if not run.get("available") and not rt:
+                lines.append(f"| `{v}` | failed: {run.get('error', '')[:100]} | | | | | | | | | |")
+                continue
+            if not run.get("available"):   # the counters up to the fault
+                rt = {**rt, "ticks": f"{rt.get('ticks')} (failed: {run.get('error', '')[:60]})"}
+            lat, per, pc = rt.get("latency_us", {}), rt.get("period_us", {}), rt.get("plant_compute_us", {})
+            lines.append(f"| `{v}` | {rt.get('ticks')} | {100 * rt.get('missed_fraction', float('nan')):.2f} % | "
+                         f"{_f(lat.get('p50'), '{:.0f}')} | {_f(lat.get('p99'), '{:.0f}')} | "
+                         f"{_f(lat.get('max'), '{:.0f}')} | {_f(per.get('p99'), '{:.0f}')} | "
+                         f"{_f(pc.get('p50'), '{:.0f}')} | {run.get('recorder_lost_total')} | {_proc_cells(run)} | "
+                         f"<= {100 * RT_TARGETS['missed_fraction']:g} %, p99 <= {RT_TARGETS['latency_p99_us']:g}, 0 |")
+        lines.append("")
+        for v, run in rts.items():
+            if run.get("hops_us"):
+                lines.append(f"Hops, realtime `{v}` (µs p50 / p99): " + "; ".join(
+                    f"{n} {_f(h.get('p50'), '{:.0f}')} / {_f(h.get('p99'), '{:.0f}')}"
+                    for n, h in run["hops_us"].items()))
+                rr = run.get("recorder_receive_us", {}).get("/quadmanip/sim/measurement")
+                if rr:
+                    lines.append(f"  recorder receive (measurement) {_f(rr.get('p50'), '{:.0f}')} / "
+                                 f"{_f(rr.get('p99'), '{:.0f}')}")
+        lines.append("")
+    return lines
 
 
 def markdown(r: dict[str, Any]) -> str:
@@ -311,33 +627,101 @@ def markdown(r: dict[str, Any]) -> str:
              f"Machine: {m['nproc']} cores ({m['cpu_model']}), load average {m['loadavg'][0]:.2f} at start, "
              f"{m['loadavg_end'][0]:.2f} at end; Python {m['python']}, numpy {m['numpy']}, pinocchio "
              f"{m['pinocchio']}, {m['rmw']}; commit {r.get('git')}. Scenario {s['name']!r} (seed {s['seed']}).",
-             "", "## Real-time factor (sim s / wall s)", "",
-             "| what | sim s | wall s | real-time factor | target |", "|---|---|---|---|---|"]
-    e = r["engine"]
-    lines.append(f"| in-process engine, no recording | {e['no_record']['sim_s']:g} | {e['no_record']['wall_s']:.2f} | "
-                 f"{e['no_record']['real_time_factor']:.2f}x | >= {TARGETS['engine']:g}x |")
-    lines.append(f"| in-process engine, recording | {e['record']['sim_s']:g} | {e['record']['wall_s']:.2f} | "
-                 f"{e['record']['real_time_factor']:.2f}x | |")
-    for key, label in (("ros", "SingleThreadedExecutor (default)"), ("ros_events", "EventsExecutor")):
-        for d, v in r.get(key, {}).items():
-            what = f"ROS graph lockstep `{d}`, recorder on, {label}"
-            if not v.get("available"):
-                lines.append(f"| {what} | - | - | not available: {v.get('error', '')[:120]} | "
-                             f">= {TARGETS.get(d, 0):g}x |")
-                continue
-            lines.append(f"| {what} (tick loop; incl. start-up) | {v['sim_s']:g} | "
-                         f"{_f(v['loop_wall_s'])} ({v['wall_s']:.2f}) | {_f(v['loop_real_time_factor'])}x "
-                         f"({v['real_time_factor']:.2f}x) | >= {TARGETS.get(d, 0):g}x |")
-    c = r["cores_us"]
-    lines += ["", f"## Per-core compute per tick (µs; ticks {c['from_tick']}..{c['ticks'] - 1}, FTRLS updating)", "",
-              "| core | median | p90 | mean |", "|---|---|---|---|"]
-    for k in ("plant_step", "impedance", "dob", "estimator", "msg_fill_serialise", "msg_fill", "msg_serialise",
-              "plant_measure", "plant_truth", "bag_write", "tick_total"):
-        v = c["cores"][k]
-        lines.append(f"| {k} | {v['median']:.1f} | {v['p90']:.1f} | {v['mean']:.1f} |")
-    lines += ["", f"Yardstick: one bare Pinocchio ABA call {c['aba_us']:.2f} µs (same run).", ""]
-    missing = {f"{d} ({v.get('executor')})": v.get("recorder_missing") for key in ("ros", "ros_events")
-               for d, v in r.get(key, {}).items() if v.get("recorder_missing")}
+             "", "Variants (environment of every node process): " + "; ".join(
+                 f"`{v}` = {e['QUADMANIP_EXECUTOR']} executor, {e['RMW_FASTRTPS_PUBLICATION_MODE'].lower()} "
+                 "publication" for v, e in r.get("variants", {}).items()), ""]
+    if "engine" in r:
+        e = r["engine"]
+        lines += ["## In-process engine (sim s / wall s)", "", "| what | sim s | wall s | real-time factor | target |",
+                  "|---|---|---|---|---|",
+                  f"| no recording | {e['no_record']['sim_s']:g} | {e['no_record']['wall_s']:.2f} | "
+                  f"{e['no_record']['real_time_factor']:.2f}x | >= {TARGETS['engine']:g}x |",
+                  f"| recording | {e['record']['sim_s']:g} | {e['record']['wall_s']:.2f} | "
+                  f"{e['record']['real_time_factor']:.2f}x | |", ""]
+    lock = r.get("lockstep") or {}
+    if lock:
+        vs = list(lock)
+        lines += [f"## ROS graph, lockstep ({s['ros_duration_s']:g} s sim): real-time factor of the tick loop", "",
+                  "Ratio = variant / baseline, same run. CPU: cores used per process during the loop.", "",
+                  "| deployment | recorder | " + " | ".join(f"`{v}`" for v in vs) + " | target |",
+                  "|---|---|" + "---|" * len(vs) + "---|"]
+        for d in DEPLOY_ORDER:
+            for rec in ("record", "no_record"):
+                cells = []
+                base = _lock_rtf(lock.get(BASELINE, {}).get(d, {}).get(rec))
+                if not any(d in lock[v] for v in vs):
+                    continue
+                for v in vs:
+                    run = lock[v].get(d, {}).get(rec)
+                    x = _lock_rtf(run)
+                    if run is None:
+                        cells.append("-")
+                    elif x is None:
+                        cells.append(f"failed: {run.get('error', '')[:60]}")
+                    else:
+                        ratio = f" ({x / base:.2f})" if base and v != BASELINE else ""
+                        cells.append(f"{x:.2f}x{ratio}")
+                tgt = f">= {TARGETS[d]:g}x" if rec == "record" else ""
+                lines.append(f"| {d} | {'on' if rec == 'record' else 'off'} | " + " | ".join(cells) + f" | {tgt} |")
+        lines += ["", "CPU per process (cores) during the loop, recorder on:", ""]
+        for d in DEPLOY_ORDER:
+            for v in vs:
+                run = lock[v].get(d, {}).get("record")
+                if run and run.get("available"):
+                    lines.append(f"- {d}, `{v}`: {_proc_cells(run)}")
+        lines.append("")
+        hop_runs = [(v, lock[v].get("aircraft", {}).get("record")) for v in vs]
+        hop_runs = [(v, x) for v, x in hop_runs if x and x.get("hops_us")]
+        if hop_runs:
+            lines += ["Per-hop latency, lockstep `aircraft`, recorder on (µs, p50 / p99; publish to publish, from "
+                      "the DDS source timestamps in the bag):", "",
+                      "| hop | " + " | ".join(f"`{v}`" for v, _ in hop_runs) + " |", "|---|" + "---|" * len(hop_runs)]
+            for name, *_ in HOPS:
+                lines.append(f"| {name} | " + " | ".join(
+                    f"{_f(x['hops_us'][name].get('p50'), '{:.0f}')} / {_f(x['hops_us'][name].get('p99'), '{:.0f}')}"
+                    for _, x in hop_runs) + " |")
+            lines.append("")
+        ex = [(d, v, lock[v][d]["record"]) for d in DEPLOY_ORDER for v in vs
+              if lock[v].get(d, {}).get("record", {}).get("executor_stats")]
+        if ex:
+            lines += ["Per node, lean executor, recorder on (µs per tick: callback = compute + publish; take = "
+                      "DDS take + deserialise):", "", "| deployment | variant | node | callback | take | takes/tick |",
+                      "|---|---|---|---|---|---|"]
+            for d, v, run in ex:
+                for n, st in sorted(run["executor_stats"].items()):
+                    lines.append(f"| {d} | `{v}` | {n} | {st['callback_us_per_tick']:.0f} | "
+                                 f"{st['take_us_per_tick']:.0f} | {st['takes_per_tick']:.1f} |")
+            lines.append("")
+    for rkey, rlabel in (("realtime", "on"), ("realtime_no_record", "off")):
+        lines += _realtime_md(r, rkey, rlabel)
+    if "soak" in r:
+        sk = r["soak"]
+        lines += [f"## Soak: {s.get('soak_clock') or 'realtime'} `aircraft`, recorder on, `{SOAK_VARIANT}` "
+                  f"({s['soak_duration_s']:g} s sim, loop wall {_f(sk.get('loop_wall_s'), '{:.0f}')} s)", ""]
+        if not sk.get("available"):
+            lines.append(f"failed: {sk.get('error')}")
+        else:
+            rt = sk.get("realtime") or {}
+            if rt:
+                lines += [f"Missed {100 * rt.get('missed_fraction', float('nan')):.2f} %, latency p99 "
+                          f"{_f(rt.get('latency_us', {}).get('p99'), '{:.0f}')} µs."]
+            lines += [f"Lost (published - written, 1 kHz topics): {sk.get('recorder_lost_total')}.",
+                      "", "| process | RSS kB after warm-up | end | max | growth | CPU (cores) |", "|---|---|---|---|---|---|"]
+            for n, p in sorted((sk.get("processes") or {}).items()):
+                lines.append(f"| {n} | {p['rss_kb_start']} | {p['rss_kb_end']} | {p['rss_kb_max']} | "
+                             f"{p['rss_growth_pct']:.1f} % | {p['cpu_cores']:.2f} |")
+        lines.append("")
+    if "cores_us" in r:
+        c = r["cores_us"]
+        lines += [f"## Per-core compute per tick, in-process engine (µs; ticks {c['from_tick']}..{c['ticks'] - 1}, "
+                  "FTRLS updating)", "", "| core | median | p90 | mean |", "|---|---|---|---|"]
+        for k in ("plant_step", "impedance", "dob", "estimator", "msg_fill_serialise", "msg_fill", "msg_serialise",
+                  "plant_measure", "plant_truth", "bag_write", "tick_total"):
+            v = c["cores"][k]
+            lines.append(f"| {k} | {v['median']:.1f} | {v['p90']:.1f} | {v['mean']:.1f} |")
+        lines += ["", f"Yardstick: one bare Pinocchio ABA call {c['aba_us']:.2f} µs (same run).", ""]
+    missing = {f"{d} ({v})": cases["record"].get("recorder_missing") for v, per in lock.items()
+               for d, cases in per.items() if cases.get("record", {}).get("recorder_missing")}
     if missing:
         lines += ["Recorder: messages missing from the bag (one per tick expected):", ""]
         for d, mm in missing.items():
@@ -356,25 +740,45 @@ def write_results(r: dict[str, Any], directory: pathlib.Path = RESULTS_DIR) -> t
 
 # ---------------------------------------------------------------------------------------- CLI
 def add_parser(sub) -> None:
-    p = sub.add_parser("bench", help="benchmark: engine and ROS-graph real-time factors, per-core µs per tick",
-                       description="Measure, side by side in one run, the in-process engine and the ROS graph "
-                                   "(lockstep, every deployment) on the paper scenario; write "
-                                   "bench/results/latest.json and latest.md.")
-    p.add_argument("--quick", action="store_true", help="short durations (3 s engine, 2 s ROS graph; ~2 min)")
+    p = sub.add_parser("bench", help="benchmark: engine and ROS-graph real-time factors, realtime latency, soak",
+                       description="Measure, side by side in one run, the in-process engine, the ROS graph in "
+                                   "lockstep (every deployment, recorder on and off, each executor variant) and "
+                                   "in realtime at 1 kHz (aircraft, recorder on) on the paper scenario; write "
+                                   "bench/results/latest.json and latest.md (keys: docs/performance.md).")
+    p.add_argument("--quick", action="store_true",
+                   help="short durations (3 s engine, 2 s lockstep, 5 s realtime; ~8 min)")
     p.add_argument("--deploy", action="append", choices=DEPLOY_ORDER,
-                   help="ROS deployments to measure (repeatable; default all)")
-    p.add_argument("--no-ros", action="store_true", help="skip the ROS graph")
+                   help="lockstep deployments to measure (repeatable; default all)")
+    p.add_argument("--variant", action="append", choices=tuple(VARIANTS),
+                   help=f"lockstep variants (repeatable; default {', '.join(DEFAULT_VARIANTS)})")
+    p.add_argument("--realtime-variant", action="append", choices=tuple(VARIANTS),
+                   help=f"realtime variants (repeatable; default {', '.join(REALTIME_VARIANTS)})")
+    p.add_argument("--no-ros", action="store_true", help="skip the ROS graph (lockstep and realtime)")
+    p.add_argument("--no-lockstep", action="store_true", help="skip the lockstep ROS runs")
+    p.add_argument("--no-realtime", action="store_true", help="skip the realtime ROS runs")
+    p.add_argument("--no-engine", action="store_true", help="skip the in-process engine and per-core timings")
     p.add_argument("--engine-duration", type=float, help="sim seconds of the engine runs (default 30, quick 3)")
-    p.add_argument("--ros-duration", type=float, help="sim seconds of the ROS runs (default 10, quick 2)")
+    p.add_argument("--ros-duration", type=float, help="sim seconds of the lockstep runs (default 10, quick 2)")
+    p.add_argument("--realtime-duration", type=float, help="seconds of the realtime runs (default 60, quick 5)")
+    p.add_argument("--soak", nargs="?", type=float, const=600.0, default=None, metavar="SECONDS",
+                   help=f"also a soak run: realtime aircraft with the recorder, {SOAK_VARIANT}, RSS of every "
+                        "process sampled every 5 s (default 600 s)")
+    p.add_argument("--soak-clock", choices=("realtime", "lockstep"), default="realtime",
+                   help="clock of the soak run (lockstep: the same code paths for a memory check when the "
+                        "realtime loop cannot keep up; the duration is then sim seconds)")
     p.add_argument("--out", type=pathlib.Path, default=RESULTS_DIR, help="results directory")
     p.set_defaults(func=main)
 
 
 def main(args) -> int:
-    deploys = () if args.no_ros else tuple(args.deploy or DEPLOY_ORDER)
+    deploys = () if args.no_ros or args.no_lockstep else tuple(args.deploy or DEPLOY_ORDER)
+    rt = () if args.no_ros or args.no_realtime else tuple(args.realtime_variant or REALTIME_VARIANTS)
     try:
         r = run_bench(args.quick, deploys, args.engine_duration, args.ros_duration,
-                      log=lambda s: print(s, file=sys.stderr, flush=True))
+                      log=lambda s: print(s, file=sys.stderr, flush=True),
+                      variants=tuple(args.variant or DEFAULT_VARIANTS), realtime_variants=rt,
+                      realtime_duration=args.realtime_duration, soak_duration=args.soak,
+                      engine=not args.no_engine, soak_clock=args.soak_clock)
     except ScenarioError as exc:
         print(f"quadmanip bench: {exc}", file=sys.stderr)
         return 2

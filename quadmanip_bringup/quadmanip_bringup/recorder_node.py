@@ -15,7 +15,10 @@ Run: ``python -m quadmanip_bringup.recorder_node --ros-args -p output:=DIR -p to
   take it kept 16 k msg/s without loss). A 20 Hz timer writes the list in one batch and lets the
   writer flush a chunk that has been open too long.
 - SIGINT/SIGTERM: the handlers complete a future the executor spins on; the node then takes what is
-  still queued in DDS, writes it, closes the bag (metadata.yaml) and prints one line
+  still queued in DDS (until nothing came for 0.2 s and, with ``expect_count`` > 0 -- the lockstep
+  runner passes its tick count -- until every topic but /diagnostics has that many, at most 8 s, not
+  after a second signal: a sample whose first delivery failed only comes with the reliable protocol's
+  repair), writes it, closes the bag (metadata.yaml) and prints one line
   ``RECORDER_SUMMARY {"bag": ..., "received": {...}, "written": {...}}`` for the runner to compare
   with what was published. Exit status 0; 2 for an invalid parameter; 1 if writing failed.
 """
@@ -107,6 +110,7 @@ class Recorder(Node):
         self.declare_parameter("discover_period", 0.5, ro)
         self.declare_parameter("summary_path", "", ro)
         self.declare_parameter("take_batch", 64, ro)
+        self.declare_parameter("expect_count", 0, ro)
 
         try:
             specs = list(self.get_parameter("topics").value)
@@ -117,6 +121,7 @@ class Recorder(Node):
         chunk_duration = self._float("chunk_duration", 0.001, 60.0)
         self.discover_period = self._float("discover_period", 0.01, 60.0)
         self.take_batch = self._int("take_batch", 1, 100_000)
+        self.expect_count = self._int("expect_count", 0, 1 << 62)
         compression = self.get_parameter("compression").value
         if compression not in ("zstd", "none"):
             raise RecorderConfigError(f"parameter 'compression' = {compression!r}: allowed 'zstd' or 'none'")
@@ -290,11 +295,24 @@ class Recorder(Node):
         return summary
 
 
-def drain(executor: Executor, recorder: Recorder, idle_s: float = 0.2, limit_s: float = 5.0) -> None:
-    """Take what DDS still holds for the recorder: spin until nothing arrived for ``idle_s``."""
+def drain(executor: Executor, recorder: Recorder, idle_s: float = 0.2, limit_s: float = 5.0,
+          expect_limit_s: float = 8.0, abort=lambda: False) -> None:
+    """Take what DDS still holds for the recorder: spin until nothing arrived for ``idle_s``.
+
+    With ``expect_count`` (a lockstep run: the runner knows every 1 kHz topic carries that many
+    messages), also until each recorded topic but /diagnostics has that many, for at most
+    ``expect_limit_s`` and unless ``abort()`` (a second signal: an interrupted run, whose topics will not
+    be complete): a sample whose first delivery failed only comes with the reliable protocol's repair,
+    after the writer's next heartbeat, which can be later than ``idle_s``."""
     start = last_change = time.monotonic()
     total = sum(recorder.received.values())
-    while time.monotonic() - last_change < idle_s and time.monotonic() - start < limit_s:
+
+    def short() -> bool:
+        n = recorder.expect_count
+        return bool(n) and not abort() and time.monotonic() - start < expect_limit_s and any(
+            c < n for t, c in recorder.received.items() if t != "/diagnostics")
+
+    while (time.monotonic() - last_change < idle_s and time.monotonic() - start < limit_s) or short():
         executor.spin_once(timeout_sec=0.02)
         now_total = sum(recorder.received.values())
         if now_total != total:
@@ -360,6 +378,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def request_stop(signum: int, _frame: Any) -> None:
         stop.setdefault("signal", signum)
+        stop["count"] = stop.get("count", 0) + 1   # a second signal: stop without waiting for expect_count
 
     previous = {s: signal.signal(s, request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -379,7 +398,7 @@ def main(argv: list[str] | None = None) -> int:
             # these raw subscriptions whose callback takes the message info, and its spin() never
             # returns to Python for signals.
             spin_until_stopped(executor, recorder, stop)
-            drain(executor, recorder)
+            drain(executor, recorder, abort=lambda: stop.get("count", 0) > 1)
         finally:
             summary = recorder.close()
             print("RECORDER_SUMMARY " + json.dumps(summary), flush=True)

@@ -44,10 +44,11 @@ class Proc:
     log: pathlib.Path
 
 
-def _start(name: str, cmd: list[str], env: dict, logdir: pathlib.Path) -> Proc:
+def _start(name: str, cmd: list[str], env: dict, logdir: pathlib.Path, nice: int = 0) -> Proc:
     log = logdir / f"{name}.log"
     f = open(log, "w")
-    p = subprocess.Popen(cmd, env=env, stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
+    p = subprocess.Popen(cmd, env=env, stdout=f, stderr=subprocess.STDOUT, start_new_session=True,
+                         preexec_fn=(lambda: os.nice(nice)) if nice else None)
     return Proc(name, p, log)
 
 
@@ -98,7 +99,7 @@ def parse_kill(specs) -> dict[str, float]:
 
 def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clock: str = "lockstep",
             record: bool = True, progress=None, command_timeout: float = 5.0,
-            kill: dict[str, float] | None = None) -> dict:
+            kill: dict[str, float] | None = None, recorder_nice: int | None = None) -> dict:
     """Run the scenario through the ROS graph. ``kill`` (fault injection): {process: sim time [s]}:
     that node process is SIGKILLed once the plant has reached the time; the others keep running to
     the scenario's end, and the result lists the kills and what each topic then lacks (no failure)."""
@@ -121,6 +122,10 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
     lease = acquire_domain()
     env = lease.env()
     env.setdefault("PYTHONUNBUFFERED", "1")
+    if clock == "lockstep":
+        # lockstep waits for every hop: Fast DDS's synchronous publication sends in the caller instead of
+        # waking its sender thread per message (bench: 1.2-1.8x on top of the lean executor)
+        env.setdefault("RMW_FASTRTPS_PUBLICATION_MODE", "SYNCHRONOUS")
     def ros_args():
         return ["--ros-args", "--params-file", str(params_path),
                 "-p", f"scenario_file:={scen_path}", "-p", f"clock:={clock}",
@@ -137,7 +142,12 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
             rec_cmd = [sys.executable, "-m", "quadmanip_bringup.recorder_node", "--ros-args",
                        "-p", "use_sim_time:=" + ("true" if clock == "lockstep" else "false"),
                        "-p", f"output:={out}", "-p", "topics:=[" + ",".join(f"'{t}'" for t in rec_topics) + "]"]
-            rec = _start("recorder", rec_cmd, env, logdir)
+            if clock == "lockstep" and not kill:   # every 1 kHz topic carries one message per tick: drain until then
+                rec_cmd += ["-p", f"expect_count:={scenario.ticks}"]
+            # realtime: the recorder is off the control path; a lower CPU priority lets the plant and the
+            # controllers run first when the cores are short (its 1000-deep queues absorb the wait)
+            rec = _start("recorder", rec_cmd, env, logdir,
+                         nice=(10 if clock == "realtime" else 0) if recorder_nice is None else recorder_nice)
             procs.append(rec)
             deadline = time.monotonic() + 60
             while "RECORDER_READY" not in rec.log.read_text(errors="replace"):
@@ -199,10 +209,22 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
         for p in procs:
             if p.name != "recorder":
                 _stop(p)
+        # the plant ran to the end but under its command failsafe: the bag is complete, the run failed
+        faults = [ln for ln in plant_proc.log.read_text(errors="replace").splitlines() if ln.startswith("PLANT_FAULT ")]
+        if faults:
+            raise RunError(f"the plant reported a fault: {faults[-1][len('PLANT_FAULT '):]}; bag kept in {out}")
         return {"wall_s": wall, "recorder": summary, "domain_id": lease.domain_id, "bag": str(out),
                 "killed": killed}
     finally:
         for p in procs:
+            if p.name == "recorder" and p.popen.poll() is None:
+                # an interrupted run: a second SIGINT tells the recorder not to wait for the lockstep
+                # message count (expect_count) that this run will not reach
+                try:
+                    os.killpg(p.popen.pid, signal.SIGINT)
+                    time.sleep(0.1)
+                except ProcessLookupError:
+                    pass
             _stop(p, signal.SIGINT, timeout=10)
         lease.release()
         out.mkdir(parents=True, exist_ok=True)

@@ -24,16 +24,86 @@ def test_core_timings_and_result_files(tmp_path):
          "machine": {**bench.machine_info(), "loadavg_end": [0.0, 0.0, 0.0]},
          "scenario": {"name": "paper", "seed": 1, "engine_duration_s": 0.05, "ros_duration_s": 0.05},
          "engine": {"no_record": engine, "record": engine}, "cores_us": cores,
-         "ros": {"aircraft": {"available": True, "record": True, "executor": "default", "sim_s": 2.0,
-                              "wall_s": 10.0, "real_time_factor": 0.2, "loop_wall_s": 8.0,
-                              "loop_real_time_factor": 0.25, "recorder_missing": {"/clock": 3}},
-                 "single": {"available": False, "record": True, "executor": "default", "error": "boom"}},
-         "ros_events": {}}
+         "variants": {v: bench.VARIANTS[v] for v in ("baseline", "lean_sync")},
+         "lockstep": {
+             "baseline": {
+                 "aircraft": {"record": {"available": True, "record": True, "executor": "single", "sim_s": 2.0,
+                                         "wall_s": 10.0, "real_time_factor": 0.2, "loop_wall_s": 8.0,
+                                         "loop_real_time_factor": 0.25, "recorder_missing": {"/clock": 3},
+                                         "processes": {"plant": {"cpu_cores": 0.4}}}},
+                 "single": {"record": {"available": False, "record": True, "executor": "single", "error": "boom"}}},
+             "lean_sync": {
+                 "aircraft": {"record": {"available": True, "record": True, "executor": "lean", "sim_s": 2.0,
+                                         "wall_s": 5.0, "real_time_factor": 0.4, "loop_wall_s": 4.0,
+                                         "loop_real_time_factor": 0.5,
+                                         "executor_stats": {"dob": {"callback_us_per_tick": 100.0,
+                                                                    "take_us_per_tick": 20.0,
+                                                                    "takes_per_tick": 2.0}}}}}},
+         "realtime": {"lean_sync": {"available": True, "recorder_lost_total": 0,
+                                    "realtime": {"ticks": 2000, "missed_fraction": 0.0005,
+                                                 "latency_us": {"p50": 300.0, "p99": 700.0, "max": 900.0},
+                                                 "period_us": {"p99": 1100.0}, "plant_compute_us": {"p50": 200.0}}},
+                      "baseline": {"available": False, "error": "plant exited with code 1",
+                                   "realtime": {"ticks": 900, "missed_fraction": 0.9,
+                                                "latency_us": {"p50": 5e4, "p99": 5e4, "max": 6e5}}}},
+         "soak": {"available": True, "recorder_lost_total": 0, "realtime": {"missed_fraction": 0.0},
+                  "processes": {"plant": {"rss_kb_start": 100, "rss_kb_end": 104, "rss_kb_max": 104,
+                                          "rss_growth_pct": 4.0, "cpu_cores": 0.5}}}}
+    r["scenario"].update(realtime_duration_s=2.0, soak_duration_s=600.0)
     r["targets"] = bench.targets(r)
-    assert r["targets"]["aircraft"]["measured"] == 0.25 and not r["targets"]["aircraft"]["reached"]
-    assert r["targets"]["single"]["measured"] is None
+    t = r["targets"]
+    assert t["aircraft"]["measured"] == {"baseline": 0.25, "lean_sync": 0.5} and not t["aircraft"]["reached"]
+    assert t["single"]["measured"] == {"baseline": None}
+    assert t["realtime"]["measured"]["lean_sync"]["reached"]
+    assert not t["realtime"]["measured"]["baseline"]["reached"]
+    assert t["soak"]["reached"] and t["soak"]["measured"]["rss_growth_pct_max"] == 4.0
     j, md = bench.write_results(r, tmp_path / "results")
     assert json.loads(j.read_text())["cores_us"]["cores"]["dob"]["n"] >= 39
     text = md.read_text()
-    assert "not available: boom" in text and "| impedance |" in text and "/clock -3" in text
+    assert "failed: boom" in text and "| impedance |" in text and "/clock -3" in text
+    assert "0.50x (2.00)" in text, "variant ratio to the baseline of the same run"
+    assert "| `lean_sync` | 2000 | 0.05 % | 300 | 700 |" in text
+    assert "900 (failed: plant exited with code 1)" in text and "| plant | 100 | 104 | 104 | 4.0 % |" in text
     assert r["machine"]["nproc"] >= 1 and r["machine"]["cpu_model"]
+
+
+def test_bag_hops_from_stamps_and_source_timestamps(tmp_path):
+    import struct
+
+    from quadmanip_bringup.bagfile import BagWriter
+
+    dt = 1_000_000
+    meas, acc, u = "/quadmanip/sim/measurement", "/quadmanip/control/joint_accel_cmd", "/quadmanip/control/actuator_cmd"
+    with BagWriter(tmp_path / "bag") as w:
+        for t, type_name in ((meas, "quadmanip_msgs/msg/Measurement"), (acc, "quadmanip_msgs/msg/JointAccelCommand"),
+                             (u, "quadmanip_msgs/msg/ActuatorCommand")):
+            w.add_topic(t, type_name)
+        for k in range(100):
+            cdr = b"\x00\x01\x00\x00" + struct.pack("<iI", k * dt // 10**9, k * dt % 10**9) + bytes(8)
+            t0 = 10**12 + k * dt
+            w.write(meas, cdr, t0 + 50_000, t0)                 # recorder receives 50 µs after publish
+            w.write(acc, cdr, t0 + 400_000, t0 + 300_000)       # impedance publishes 300 µs later
+            w.write(u, cdr, t0 + 600_000, t0 + 300_000 + 200_000 + (k % 2) * 1000)
+    h = bench.bag_hops(tmp_path / "bag", dt, realtime=True)
+    assert h["hops_us"]["impedance: measurement -> joint_accel_cmd"]["p50"] == 300.0
+    assert h["hops_us"]["dob: joint_accel_cmd -> actuator_cmd"]["max"] == 201.0
+    assert h["hops_us"]["sensor to actuator: measurement -> actuator_cmd"]["n"] == 100
+    assert h["hops_us"]["plant: actuator_cmd k -> measurement k+1"]["n"] == 99
+    assert h["recorder_receive_us"][meas]["p50"] == 50.0
+    assert bench.bag_hops(tmp_path / "bag", dt, realtime=False, ticks=90)["ticks_in_bag"] == {meas: 90, acc: 90, u: 90}
+
+
+def test_realtime_stats_counters():
+    from quadmanip_sim.plant_node import RealtimeStats
+
+    rt = RealtimeStats(10)
+    for k in range(10):
+        rt.published(k)
+        if k != 3:
+            rt._pub_ns[k & (rt.RING - 1)] -= 250_000 + 1000 * k   # published 250 + k µs ago
+            rt.command(k)
+    rt.command(42)                                               # answers nothing published
+    s = rt.summary(10)
+    assert s["commands_matched"] == 9 and s["commands_unmatched"] == 1
+    lat = s["latency_us"]
+    assert lat["n"] == 9 and 250 <= lat["p50"] <= 260 and 259 <= lat["max"] < 300

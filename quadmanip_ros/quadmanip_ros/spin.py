@@ -1,23 +1,33 @@
 """Run rclpy nodes until SIGINT/SIGTERM, with a clean shutdown.
 
-The default executor is rclpy's `SingleThreadedExecutor`, driven by a `spin_once` loop that checks a
+The default executor is the lean loop below (`lean`), driven by a Python loop that checks a
 stop flag set by our SIGINT/SIGTERM handlers (rclpy's own handlers are disabled so that ours run). A
 node may also request the stop itself (e.g. the plant when its scenario ends) through `Stopper.stop()`.
 
-`rclpy.experimental.EventsExecutor` (Jazzy wheels, rclpy 7.1.6) is available as `executor="events"`
-(or `QUADMANIP_EXECUTOR=events` for every node process of a run), driven by the same `spin_once`
-loop: `spin_until_future_complete` and `spin` never hand control back to the interpreter, so Python
-signal handlers and a stop requested from a timer are not seen (the process had to be SIGKILLed);
-`spin_once` does return (SIGINT/SIGTERM end the nodes cleanly), but raises SystemError for raw
-subscriptions whose callback takes the message info (the recorder keeps its own loop).
-Measured (docs/performance.md): an idle `SingleThreadedExecutor.spin_once` over the four nodes of the
-flight-computer container costs ~0.5 ms of Python (the wait set is rebuilt from every entity on each
-call, several times per tick); `EventsExecutor` makes the lockstep graph ~3x faster. It is not the
-default yet: at that speed the lockstep start-up race (a reader not yet matched when the first
-messages flow) shows up more often in the bit-for-bit test (docs/performance.md, "ROS graph").
+`QUADMANIP_EXECUTOR` (or `executor=`) selects, for every node process of a run:
+- `single`: rclpy's plain `SingleThreadedExecutor.spin_once` (the benchmark's baseline). Costs ~0.5 ms of Python per call over the
+  four nodes of the flight-computer container: it rebuilds its wait set from every entity (and
+  generators, tasks) on each call, several times per tick.
+- `lean`: `LeanLoop` below: the same nodes registered with a `SingleThreadedExecutor` subclass, but the
+  loop keeps one rcl wait set over the subscriptions and timers (rebuilt only when an entity is
+  created or destroyed), takes each ready subscription empty and calls the callbacks directly, in the
+  order the nodes were added; services, clients, guard conditions and QoS event handlers are polled
+  every 0.1 s. The default: 2-3.5x the baseline in every deployment, measured side by side
+  (docs/performance.md, "Executors and transport").
+- `events`: `rclpy.experimental.EventsExecutor` (Jazzy wheels, rclpy 7.1.6), driven by the same
+  `spin_once` loop: its `spin_until_future_complete` and `spin` never hand control back to the
+  interpreter, so Python signal handlers and a stop requested from a timer are not seen; `spin_once`
+  returns (SIGINT/SIGTERM end the nodes cleanly), but raises SystemError for raw subscriptions whose
+  callback takes the message info (the recorder keeps its own loop).
+
+Each loop returns to Python at least every 0.1 s, so signals are seen. At shutdown every process
+prints `PUBLISHED {topic: n}` (each publisher's `publish` is counted) and, with `lean`,
+`EXECUTOR_STATS {node: {take_us, callback_us, takes, calls}}`, which `./quadmanip bench` reads;
+`QUADMANIP_PROFILE=DIR` writes a cProfile of the spin loop to DIR.
 """
 from __future__ import annotations
 
+import json
 import os
 import signal
 import sys
@@ -44,7 +54,10 @@ class Stopper:
 
 def default_executor() -> str:
     """The executor kind of ``run_nodes`` (and the recorder): ``QUADMANIP_EXECUTOR`` or the default."""
-    return os.environ.get("QUADMANIP_EXECUTOR", "single")
+    return os.environ.get("QUADMANIP_EXECUTOR", "lean")
+
+
+EXECUTORS = ("single", "events", "lean")
 
 
 def make_executor(kind: str = "events"):
@@ -53,7 +66,25 @@ def make_executor(kind: str = "events"):
         return EventsExecutor()
     if kind == "single":
         return SingleThreadedExecutor()
-    raise ValueError(f"unknown executor {kind!r} (events | single)")
+    if kind == "lean":
+        return LeanExecutor()
+    raise ValueError(f"unknown executor {kind!r} ({' | '.join(EXECUTORS)})")
+
+
+def count_publishes(nodes) -> dict[str, list]:
+    """Wrap every publisher's ``publish`` of ``nodes`` with a counter (one list per topic, shared by
+    the publishers of a topic in this process); what ``run_nodes`` prints as ``PUBLISHED``."""
+    counts: dict[str, list] = {}
+    for node in nodes:
+        for pub in node.publishers:
+            c = counts.setdefault(pub.topic_name, [0])
+            publish = pub.publish
+
+            def counted(msg, _publish=publish, _c=c):
+                _c[0] += 1
+                _publish(msg)
+            pub.publish = counted
+    return counts
 
 
 def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, executor: str | None = None,
@@ -75,24 +106,45 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     nodes = []
+    loop = None
     try:
         for f in factories:
             nodes.append(f(stopper))
         for n in nodes:
             ex.add_node(n)
+        published = count_publishes(nodes)
+        if executor == "lean":
+            loop = LeanLoop(ex)
+            spin_once = loop.spin_once
+        else:
+            spin_once = lambda timeout_s: ex.spin_once(timeout_sec=timeout_s)  # noqa: E731
+        profile_dir = os.environ.get("QUADMANIP_PROFILE")  # cProfile of the spin loop, one file a process
+        if profile_dir:
+            import cProfile
+            prof = cProfile.Profile()
+            prof.enable()
         if executor == "events-future":
             ex.spin_until_future_complete(stopper.future)
         else:
             while not stopper.future.done():
-                ex.spin_once(timeout_sec=0.1)
+                spin_once(0.1)
+        if profile_dir:
+            prof.disable()
+            names = "+".join(n.get_name() for n in nodes)
+            prof.dump_stats(os.path.join(profile_dir, f"{names}-{os.getpid()}.prof"))
         # Let the other nodes of this process finish the work in flight before they are destroyed:
         # in lockstep the plant ends the run on the last command, while the estimator of the same
         # process still has that tick's DOb output queued (its estimate was lost otherwise).
         # Not after a fault stop (non-zero exit code): the faulting node would keep reporting it.
         t_end = time.monotonic() + (drain_s if stopper.exit_code == 0 else 0.0)
         while time.monotonic() < t_end:
-            ex.spin_once(timeout_sec=0.02)
+            spin_once(0.02)
+        print("PUBLISHED " + json.dumps({t: c[0] for t, c in published.items()}), flush=True)
+        if loop is not None:
+            print("EXECUTOR_STATS " + json.dumps(loop.stats_us()), flush=True)
     finally:
+        if loop is not None:
+            loop.close()
         for n in nodes:
             close = getattr(n, "close", None)
             if close is not None:
@@ -105,3 +157,202 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
         ex.shutdown()
         rclpy.try_shutdown()
     return stopper.exit_code
+
+
+# ---------------------------------------------------------------------------------------- lean loop
+class LeanExecutor(SingleThreadedExecutor):
+    """A SingleThreadedExecutor (nodes register with it as usual) that the lean loop drives. Its
+    ``wake()`` -- called by rclpy whenever a node creates or destroys an entity -- marks the lean
+    loop's wait set stale."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.stale = True
+        self.order: list = []        # nodes in the order they were added: the lean loop's priority
+
+    def wake(self) -> None:
+        self.stale = True
+        super().wake()
+
+    def add_node(self, node) -> bool:
+        self.stale = True
+        if node not in self.order:
+            self.order.append(node)
+        return super().add_node(node)
+
+    def remove_node(self, node) -> None:
+        self.stale = True
+        if node in self.order:
+            self.order.remove(node)
+        super().remove_node(node)
+
+
+class LeanLoop:
+    """The per-tick path of ``QUADMANIP_EXECUTOR=lean``: one rcl wait set over every subscription and
+    timer of the executor's nodes, kept (handles entered once) until an entity is created or
+    destroyed; after a wait, each ready timer is called and each ready subscription is emptied
+    (take + callback until nothing is queued), without Python-side tasks, generators or per-call
+    wait-set construction. Services (parameter services), clients, guard conditions and waitables
+    (QoS event handlers) are polled every ``slow_period_s`` through a second, zero-timeout wait set.
+
+    Callbacks must be plain functions (no coroutines); callback groups are not consulted (one
+    thread). ``stats``: per node, µs spent in takes and in callbacks and their counts (printed by
+    ``run_nodes`` as ``EXECUTOR_STATS``)."""
+
+    def __init__(self, executor: LeanExecutor, slow_period_s: float = 0.1):
+        from rclpy.impl.implementation_singleton import rclpy_implementation
+        self._rclpy = rclpy_implementation
+        self.ex = executor
+        self.slow_period_ns = int(slow_period_s * 1e9)
+        self.stats: dict[str, list] = {}
+        self._stack = None
+        self._next_slow = 0
+
+    # -- the entity sets
+    def _close(self) -> None:
+        if self._stack is not None:
+            self._stack.close()
+            self._stack = None
+
+    def _build(self) -> None:
+        from contextlib import ExitStack
+
+        from rclpy.exceptions import InvalidHandle
+        self._close()
+        self.ex.stale = False
+        stack = ExitStack()
+        subs, timers, services, clients, guards, waitables = [], [], [], [], [], []
+        for node in self.ex.order:
+            st = self.stats.setdefault(node.get_name(), [0, 0, 0, 0])  # take ns, callback ns, takes, calls
+            for kind, out, items in (("sub", subs, node.subscriptions), ("timer", timers, node.timers),
+                                     ("srv", services, node.services), ("cli", clients, node.clients),
+                                     ("gc", guards, node.guards)):
+                for e in items:
+                    try:
+                        stack.enter_context(e.handle)
+                    except InvalidHandle:
+                        continue
+                    out.append((e, st))
+            for w in node.waitables:
+                try:
+                    stack.enter_context(w)
+                except InvalidHandle:
+                    continue
+                waitables.append(w)
+        stack.enter_context(self.ex.context.handle)
+        self._stack = stack
+        ctx = self.ex.context.handle
+        self._subs = {s.handle.pointer: (s, st, s.handle, s.msg_type, s.raw,
+                                         s._callback_type is not s.CallbackType.MessageOnly)
+                      for s, st in subs}
+        self._timers = {t.handle.pointer: (t, st) for t, st in timers}
+        self._sub_handles = [v[2] for v in self._subs.values()]
+        self._timer_handles = [t.handle for t, _ in timers]
+        self._ws = self._rclpy.WaitSet(len(subs), 0, len(timers), 0, 0, 0, ctx)
+        self._services = {s.handle.pointer: s for s, _ in services}
+        self._clients = {c.handle.pointer: c for c, _ in clients}
+        self._guards = [g for g, _ in guards]
+        self._waitables = waitables
+        n_events = 0
+        for w in waitables:
+            n_events += w.get_num_entities().num_events
+        self._slow_ws = self._rclpy.WaitSet(0, len(guards), 0, len(clients), len(services), n_events, ctx)
+
+    # -- one turn
+    def spin_once(self, timeout_s: float) -> None:
+        if self.ex.stale or self._stack is None:
+            self._build()
+        pc = time.perf_counter_ns
+        ws = self._ws
+        ws.clear_entities()
+        for h in self._sub_handles:
+            ws.add_subscription(h)
+        for h in self._timer_handles:
+            ws.add_timer(h)
+        ws.wait(int(timeout_s * 1e9))
+        ready_t = ws.get_ready_entities("timer")
+        ready_s = ws.get_ready_entities("subscription")
+        for ptr in ready_t:
+            tmr, st = self._timers[ptr]
+            h = tmr.handle
+            if not h.is_timer_ready():      # cancelled timers (rcl reports them ready)
+                continue
+            t0 = pc()
+            h.call_timer()
+            tmr.callback()
+            st[1] += pc() - t0
+            st[3] += 1
+            if self.ex.stale:
+                return
+        for ptr in ready_s:
+            sub, st, h, cls, raw, with_info = self._subs[ptr]
+            cb = sub.callback
+            while True:
+                t0 = pc()
+                taken = h.take_message(cls, raw)
+                t1 = pc()
+                st[0] += t1 - t0
+                if taken is None:
+                    break
+                st[2] += 1
+                if with_info:
+                    cb(taken[0], taken[1])
+                else:
+                    cb(taken[0])
+                st[1] += pc() - t1
+                st[3] += 1
+                if self.ex.stale:
+                    return
+        now = pc()
+        if now >= self._next_slow:
+            self._next_slow = now + self.slow_period_ns
+            self._slow()
+
+    def _slow(self) -> None:
+        """Services, clients, guard conditions and waitables: a zero-timeout wait, then dispatch."""
+        ws = self._slow_ws
+        ws.clear_entities()
+        for s in self._services.values():
+            ws.add_service(s.handle)
+        for c in self._clients.values():
+            ws.add_client(c.handle)
+        for g in self._guards:
+            ws.add_guard_condition(g.handle)
+        for w in self._waitables:
+            w.add_to_wait_set(ws)
+        ws.wait(0)
+        for ptr in ws.get_ready_entities("service"):
+            srv = self._services[ptr]
+            request, header = srv.handle.service_take_request(srv.srv_type.Request)
+            if header is not None:
+                srv.send_response(srv.callback(request, srv.srv_type.Response()), header)
+        for ptr in ws.get_ready_entities("client"):
+            cli = self._clients[ptr]
+            header, response = cli.handle.take_response(cli.srv_type.Response)
+            if header is not None:
+                try:
+                    fut = cli.get_pending_request(header.request_id.sequence_number)
+                except KeyError:
+                    continue
+                fut._set_executor(self.ex)
+                fut.set_result(response)
+        ready_g = ws.get_ready_entities("guard_condition")
+        for g in self._guards:
+            if g.handle.pointer in ready_g and g.callback is not None:
+                g.callback()
+        for w in self._waitables:
+            if w.is_ready(ws):
+                data = w.take_data()
+                coro = w.execute(data)
+                try:
+                    while True:
+                        coro.send(None)
+                except StopIteration:
+                    pass
+
+    def close(self) -> None:
+        self._close()
+
+    def stats_us(self) -> dict:
+        return {name: {"take_us": st[0] / 1e3, "callback_us": st[1] / 1e3, "takes": st[2], "calls": st[3]}
+                for name, st in self.stats.items()}
