@@ -4,7 +4,9 @@ error of the contact-wrench estimate is at most 0.03 N (x, y), 0.005 N (z), 0.00
 15 s uncertainty step ("Impedance Control").
 
 Measured (seed 1, this code): the force bounds are NOT all met -- see docs/deviations.md ("End to end")
-and the issue note; tracking recovers on every axis (with estimation.input_effectiveness, the default). The assertions below are the paper's bounds, unchanged; the test is marked as an
+and the issue note; tracking recovers on every axis by the RMS criterion below (with
+estimation.input_effectiveness, the default); the report's stricter band criterion still flags z
+(an 11 mm excursion in the last second, docs/deviations.md "End to end"). The assertions below are the paper's bounds, unchanged; the test is marked as an
 expected failure (strict: it reports XPASS -> failure the day the bounds are met, so the mark must then
 be removed)."""
 from __future__ import annotations
