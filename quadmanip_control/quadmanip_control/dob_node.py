@@ -76,29 +76,25 @@ class DObNode(Node):
 
     # ------------------------------------------------------------------ inputs
     def _on_meas(self, m: Measurement) -> None:
-        if not self.inputs.check("measurement", m.tick, q=m.q):
+        now = self.inputs.accept("measurement", m, q=m.q)
+        if now is None:
             return
-        now = time.monotonic()
         if self.inputs.lockstep:
-            self.inputs.join.put("measurement", m.tick, m, now)
             self._drain(now)
             return
         lat = self.inputs.latest
-        lat.put("measurement", m.tick, m, now)
         lat.start(now)
         if lat.stale("accel_cmd", now):     # no acceleration command: position hold, paced by the measurement
             self._compute(m.tick, m, None)
 
     def _on_acc(self, a: JointAccelCommand) -> None:
-        if not self.inputs.check("accel_cmd", a.tick, ddzeta_des=a.ddzeta_des):
+        now = self.inputs.accept("accel_cmd", a, ddzeta_des=a.ddzeta_des)
+        if now is None:
             return
-        now = time.monotonic()
         if self.inputs.lockstep:
-            self.inputs.join.put("accel_cmd", a.tick, a, now)
             self._drain(now)
             return
         lat = self.inputs.latest
-        lat.put("accel_cmd", a.tick, a, now)
         self._compute(a.tick, lat.at("measurement", a.tick, now), a)
 
     def _drain(self, now: float) -> None:
@@ -149,14 +145,10 @@ class DObNode(Node):
         vals["rate_hz"] = p.rate("ticks", self.stats.ticks)
         if st.holding:
             vals["hold_pose"] = [round(float(x), 4) for x in st.zeta_hold]
-        errors, warnings = [], []
-        if self.inputs.tripped("measurement"):
-            errors.append("measurement stale: holding the last command")
-        if self.inputs.tripped("accel_cmd"):
-            errors.append("acceleration command stale: failsafe position hold")
-        rej = p.delta("rejected", self.inputs.rejected_total())
-        if rej:
-            warnings.append(f"{int(rej)} input(s) rejected in the last period")
+        errors, warnings = self.inputs.health({
+            "measurement": (True, "measurement stale: holding the last command"),
+            "accel_cmd": (True, "acceleration command stale: failsafe position hold")},
+            p.delta("rejected", self.inputs.rejected_total()))
         level, msg = diag.level_of(errors, warnings)
         return level, msg, vals
 

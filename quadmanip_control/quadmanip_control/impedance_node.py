@@ -80,34 +80,26 @@ class ImpedanceNode(Node):
 
     # ------------------------------------------------------------------ inputs
     def _on_meas(self, m: Measurement) -> None:
-        if not self.inputs.check("measurement", m.tick, q=m.q):
+        now = self.inputs.accept("measurement", m, q=m.q)
+        if now is None:
             return
-        now = time.monotonic()
         if self.inputs.lockstep:
-            self.inputs.join.put("measurement", m.tick, m, now)
             self._drain(now)
         else:
             lat = self.inputs.latest
-            lat.put("measurement", m.tick, m, now)
             lat.start(now)
             est = lat.get("estimate", now)
             self._compute(m.tick, m, lat.get("reference", now), est, lat.tripped("estimate"))
 
     def _on_ref(self, r: TaskReference) -> None:
-        if self.inputs.check("reference", r.tick, chi=r.chi, dchi=r.dchi, ddchi=r.ddchi):
-            self._put("reference", r.tick, r)
+        now = self.inputs.accept("reference", r, chi=r.chi, dchi=r.dchi, ddchi=r.ddchi)
+        if now is not None and self.inputs.lockstep:
+            self._drain(now)
 
     def _on_est(self, e: EnvironmentEstimate) -> None:
-        if self.inputs.check("estimate", e.tick, contact_wrench=e.contact_wrench):
-            self._put("estimate", e.tick, e)
-
-    def _put(self, name: str, tick: int, msg) -> None:
-        now = time.monotonic()
-        if self.inputs.lockstep:
-            self.inputs.join.put(name, tick, msg, now)
+        now = self.inputs.accept("estimate", e, contact_wrench=e.contact_wrench)
+        if now is not None and self.inputs.lockstep:
             self._drain(now)
-        else:
-            self.inputs.latest.put(name, tick, msg, now)
 
     def _drain(self, now: float) -> None:
         for k, got, stale in self.inputs.join.ready(now):
@@ -161,16 +153,11 @@ class ImpedanceNode(Node):
         p.begin(time.monotonic())
         vals = {"clock": self.clock_mode, **self.stats.counters(), **self.counters, **self.inputs.counters()}
         vals["rate_hz"] = p.rate("ticks", self.stats.ticks)
-        errors, warnings = [], []
-        if self.inputs.tripped("measurement"):
-            errors.append("measurement stale: holding the last command")
-        if self.inputs.tripped("reference"):
-            warnings.append("reference stale: holding the last good pose")
-        if self.inputs.tripped("estimate"):
-            warnings.append("estimate stale: zero contact wrench (degraded)")
-        rej = p.delta("rejected", self.inputs.rejected_total())
-        if rej:
-            warnings.append(f"{int(rej)} input(s) rejected in the last period")
+        errors, warnings = self.inputs.health({
+            "measurement": (True, "measurement stale: holding the last command"),
+            "reference": (False, "reference stale: holding the last good pose"),
+            "estimate": (False, "estimate stale: zero contact wrench (degraded)")},
+            p.delta("rejected", self.inputs.rejected_total()))
         level, msg = diag.level_of(errors, warnings)
         return level, msg, vals
 

@@ -69,26 +69,22 @@ class FTRLSNode(Node):
 
     # ------------------------------------------------------------------ inputs
     def _on_meas(self, m: Measurement) -> None:
-        if not self.inputs.check("measurement", m.tick, q=m.q):
+        now = self.inputs.accept("measurement", m, q=m.q)
+        if now is None:
             return
-        now = time.monotonic()
         if self.inputs.lockstep:
-            self.inputs.join.put("measurement", m.tick, m, now)
             self._drain(now)
         else:
-            self.inputs.latest.put("measurement", m.tick, m, now)
             self.inputs.latest.start(now)
 
     def _on_dob(self, d: DObOutput) -> None:
-        if not self.inputs.check("dob_output", d.tick, tau=d.tau, tau_dis_hat=d.tau_dis_hat):
+        now = self.inputs.accept("dob_output", d, tau=d.tau, tau_dis_hat=d.tau_dis_hat)
+        if now is None:
             return
-        now = time.monotonic()
         if self.inputs.lockstep:
-            self.inputs.join.put("dob_output", d.tick, d, now)
             self._drain(now)
         else:
             lat = self.inputs.latest
-            lat.put("dob_output", d.tick, d, now)
             self._compute(d.tick, lat.at("measurement", d.tick, now), d)
 
     def _drain(self, now: float) -> None:
@@ -140,13 +136,10 @@ class FTRLSNode(Node):
         if e.n_h > e.regressor.n_h:   # estimation.input_effectiveness: c, the share of B u that does not act
             vals["input_loss"] = float(e.h[-1])
         vals["rate_hz"] = p.rate("ticks", self.stats.ticks)
-        errors, warnings = [], []
-        for n, what in (("measurement", "measurement"), ("dob_output", "DOb output")):
-            if self.inputs.tripped(n):
-                warnings.append(f"{what} stale: no estimate published")
-        rej = p.delta("rejected", self.inputs.rejected_total())
-        if rej:
-            warnings.append(f"{int(rej)} input(s) rejected in the last period")
+        errors, warnings = self.inputs.health({
+            "measurement": (False, "measurement stale: no estimate published"),
+            "dob_output": (False, "DOb output stale: no estimate published")},
+            p.delta("rejected", self.inputs.rejected_total()))
         level, msg = diag.level_of(errors, warnings)
         return level, msg, vals
 

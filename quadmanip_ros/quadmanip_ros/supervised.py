@@ -88,6 +88,27 @@ class SupervisedInputs:
                           throttle_duration_sec=1.0)
         return False
 
+    def accept(self, name: str, msg, **arrays) -> float | None:
+        """Guard ``msg`` (its ``tick`` and ``arrays``), then put it into the join (lockstep) or the
+        latest inputs (realtime). Returns the wall time it was taken at, or None if it was rejected."""
+        if not self.check(name, msg.tick, **arrays):
+            return None
+        now = time.monotonic()
+        (self.join if self.lockstep else self.latest).put(name, msg.tick, msg, now)
+        return now
+
+    def health(self, stale: Mapping[str, tuple[bool, str]], rejected_in_period: float) -> tuple[list, list]:
+        """(errors, warnings) for the node's diagnostics: ``stale[input] = (is_error, message)`` for each
+        tripped input, plus a warning when inputs were rejected in the last period."""
+        errors: list[str] = []
+        warnings: list[str] = []
+        for name, (is_error, text) in stale.items():
+            if self.tripped(name):
+                (errors if is_error else warnings).append(text)
+        if rejected_in_period:
+            warnings.append(f"{int(rejected_in_period)} input(s) rejected in the last period")
+        return errors, warnings
+
     def set_timeouts(self, lockstep_timeout: float, realtime_timeouts: Mapping[str, float]) -> None:
         if self.lockstep:
             for n in self.join.names:
