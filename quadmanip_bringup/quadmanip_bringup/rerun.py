@@ -12,8 +12,7 @@ estimator, and its arrays come back through a pipe (same code, same libraries: t
 child cannot be started, fails or dies, the DOb loop runs here after all.
 
 The status of a re-run DOb output is the DOb node's: the stage's own ``status`` bits with the
-propagated bits of the joint-acceleration command's status (``quadmanip_model.supervision``); for a
-``DObStage`` without ``status`` bits, HOLD on a tick that counted a fault.
+propagated bits of the joint-acceleration command's status (``quadmanip_model.supervision``).
 """
 from __future__ import annotations
 
@@ -25,7 +24,6 @@ import numpy as np
 
 __all__ = ["DObResult", "EstimateResult", "Inputs", "Result", "rerun"]
 
-STATUS_HOLD = 1     # ActuatorCommand / DObOutput: holding the last safe command (docs/interfaces.md)
 
 
 @dataclass
@@ -145,20 +143,11 @@ def _dob_loop(ctrl: Any, q: np.ndarray, inputs: Inputs) -> DObResult:
     stage = ctrl.dob
     dd = np.ascontiguousarray(inputs.ddzeta_des, dtype=np.float64)
     d = _dob_arrays(n, dd)
-    du, dt_, dh, dq_, ds, dst = d.u, d.tau, d.tau_dis_hat, d.ddq_des, d.sigma_ref, d.status
-    bits = hasattr(stage, "status")
     if n:
         stage.reset(q[0], ctrl.dynamics.gravity(q[0]))
     for i in range(n):
-        faults = stage.faults
-        u, tau, dis = stage.step(q[i], dd[i])
-        du[i] = u
-        dt_[i] = tau
-        dh[i] = dis
-        dq_[i, 4:6] = stage.ddsigma_des           # SIGMA_IDX = [4, 5], as the DOb node fills ddq_des
-        ds[i] = stage.sigma_r
-        dst[i] = stage.status if bits else (STATUS_HOLD if stage.faults != faults else 0)
-    _propagate(d, stage, inputs)
+        _dob_tick(stage, q[i], dd[i], d, i)
+    _propagate(d, inputs)
     return d
 
 
@@ -168,22 +157,13 @@ def _fused(ctrl: Any, est: Any, q: np.ndarray, inputs: Inputs) -> Result:
     stage = ctrl.dob
     dd = np.ascontiguousarray(inputs.ddzeta_des, dtype=np.float64)
     d = _dob_arrays(n, dd)
-    du, dt_, dh, dq_, ds, dst = d.u, d.tau, d.tau_dis_hat, d.ddq_des, d.sigma_ref, d.status
     e = _estimate_arrays(n, int(est.wind.size))
     cw, st, dp, wd, ff, rn, sk, ss = (e.contact_wrench, e.stiffness, e.damping, e.wind, e.forgetting_factor,
                                       e.residual_norm, e.skipped, e.status)
-    bits = hasattr(stage, "status")
     if n:
         stage.reset(q[0], ctrl.dynamics.gravity(q[0]))
     for i in range(n):
-        faults = stage.faults
-        u, tau, dis = stage.step(q[i], dd[i])
-        du[i] = u
-        dt_[i] = tau
-        dh[i] = dis
-        dq_[i, 4:6] = stage.ddsigma_des
-        ds[i] = stage.sigma_r
-        dst[i] = stage.status if bits else (STATUS_HOLD if stage.faults != faults else 0)
+        tau, dis = _dob_tick(stage, q[i], dd[i], d, i)
         cw[i] = est.step(q[i], tau, dis)
         st[i] = est.stiffness
         dp[i] = est.damping
@@ -192,19 +172,27 @@ def _fused(ctrl: Any, est: Any, q: np.ndarray, inputs: Inputs) -> Result:
         rn[i] = est.residual_norm
         sk[i] = est.skipped
         ss[i] = 0 if est.accepted else 1
-    _propagate(d, stage, inputs)
+    _propagate(d, inputs)
     return Result(e, d)
 
 
-def _propagate(d: DObResult, stage: Any, inputs: Inputs) -> None:
-    """OR in the command status bits the DOb node passes on (none where the supervision bits do not exist)."""
-    if not hasattr(stage, "status") or inputs.accel_status is None:
-        return
-    try:
+def _dob_tick(stage: Any, q: np.ndarray, dd: np.ndarray, d: DObResult, i: int) -> tuple[np.ndarray, np.ndarray]:
+    """One DObStage step into row i of the DOb arrays, as the DOb node fills its messages; (tau, tau_dis_hat)."""
+    u, tau, dis = stage.step(q, dd)
+    d.u[i] = u
+    d.tau[i] = tau
+    d.tau_dis_hat[i] = dis
+    d.ddq_des[i, 4:6] = stage.ddsigma_des          # SIGMA_IDX = [4, 5]
+    d.sigma_ref[i] = stage.sigma_r
+    d.status[i] = stage.status
+    return tau, dis
+
+
+def _propagate(d: DObResult, inputs: Inputs) -> None:
+    """OR in the command status bits the DOb node passes on."""
+    if inputs.accel_status is not None:
         from quadmanip_model.supervision import STATUS_PROPAGATED
-    except ImportError:
-        return
-    d.status |= np.asarray(inputs.accel_status, dtype=np.int64) & int(STATUS_PROPAGATED)
+        d.status |= np.asarray(inputs.accel_status, dtype=np.int64) & int(STATUS_PROPAGATED)
 
 
 class _Child:
