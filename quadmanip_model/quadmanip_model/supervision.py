@@ -98,7 +98,14 @@ class InputGuard:
 
     def _array_reason(self, arrays: dict) -> str | None:
         for key, value in arrays.items():
-            a = np.asarray(value, dtype=float)
+            a = value if type(value) is np.ndarray and value.dtype == np.float64 else np.asarray(value, dtype=float)
+            box = self._boxes.get(key)
+            if box is None and a.size:
+                # fast path (one reduction): a NaN peak fails `<=`, an infinite one fails `< inf`;
+                # anything that fails goes through the exact checks below for its reason
+                peak = float(np.abs(a).max())
+                if peak <= self.limits.get(key, math.inf) and peak < math.inf:
+                    continue
             if not np.isfinite(a).all():
                 return "nonfinite"
             bound = self.limits.get(key, math.inf)
