@@ -427,10 +427,13 @@ def test_fuzz_reference(rclpy_context, processes):
         ticks = [r.tick for r in refs]
         assert ticks == list(range(n + 1)), "one reference per accepted measurement, one tick ahead"
         assert all(_finite_msg(r, ("chi", "dchi", "ddchi")) for r in refs)
-        def done():
+        def done():   # both inputs counted: the console's messages come on their own topic and may lag
             d = drv.diagnostics("reference")
-            return d is not None and d.get("measurement.received") == str(meas.sent)
-        assert drv.spin_until(done, 5.0, proc)
+            return (d is not None and d.get("measurement.received") == str(meas.sent)
+                    and d.get("reference_external.received") == str(ext.sent))
+        assert drv.spin_until(done, 5.0, proc), (
+            f"diagnostics never reported every message received: sent measurement {meas.sent}, "
+            f"reference_external {ext.sent}; last {drv.diagnostics('reference')}")
         d = drv.diagnostics("reference")
         assert {r: int(d[f"measurement.rejected.{r}"]) for r in REASONS} == meas.expected
         assert {r: int(d[f"reference_external.rejected.{r}"]) for r in ext_expected} == ext_expected

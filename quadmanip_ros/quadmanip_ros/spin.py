@@ -10,8 +10,9 @@ node may also request the stop itself (e.g. the plant when its scenario ends) th
   generators, tasks) on each call, several times per tick.
 - `lean`: `LeanLoop` below: the same nodes registered with a `SingleThreadedExecutor` subclass, but the
   loop keeps one rcl wait set over the subscriptions and timers (rebuilt only when an entity is
-  created or destroyed), takes each ready subscription empty and calls the callbacks directly, in the
-  order the nodes were added; services, clients, guard conditions and QoS event handlers are polled
+  created or destroyed), takes one message from each ready subscription per turn and calls the
+  callbacks directly, in the order the nodes were added; messages between nodes of the process are
+  delivered locally (`quadmanip_ros.localbus`, ``QUADMANIP_LOCAL_DELIVERY``); services, clients, guard conditions and QoS event handlers are polled
   every 0.1 s. The default: 2-3.5x the baseline in every deployment, measured side by side
   (docs/performance.md, "Executors and transport").
 - `events`: `rclpy.experimental.EventsExecutor` (Jazzy wheels, rclpy 7.1.6), driven by the same
@@ -39,6 +40,8 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
+from .localbus import LocalBus
+
 
 class Stopper:
     def __init__(self):
@@ -50,6 +53,12 @@ class Stopper:
         if self.future is not None and not self.future.done():
             self.reason, self.exit_code = reason, exit_code
             self.future.set_result(reason)
+
+
+def local_delivery_enabled() -> bool:
+    """``QUADMANIP_LOCAL_DELIVERY`` (default 1): the lean loop delivers messages between the nodes of
+    one process locally (``quadmanip_ros.localbus``); 0 sends every message through DDS."""
+    return os.environ.get("QUADMANIP_LOCAL_DELIVERY", "1") not in ("0", "false", "no", "")
 
 
 def default_executor() -> str:
@@ -71,18 +80,27 @@ def make_executor(kind: str = "events"):
     raise ValueError(f"unknown executor {kind!r} ({' | '.join(EXECUTORS)})")
 
 
-def count_publishes(nodes) -> dict[str, list]:
+def count_publishes(nodes, cost: bool = False) -> dict[str, list]:
     """Wrap every publisher's ``publish`` of ``nodes`` with a counter (one list per topic, shared by
-    the publishers of a topic in this process); what ``run_nodes`` prints as ``PUBLISHED``."""
+    the publishers of a topic in this process); what ``run_nodes`` prints as ``PUBLISHED``. With
+    ``cost`` (``QUADMANIP_PUBLISH_COST=1``) the list also sums the wall and thread-CPU ns spent in
+    ``publish`` (printed as ``PUBLISH_COST``, µs per call)."""
     counts: dict[str, list] = {}
     for node in nodes:
         for pub in node.publishers:
-            c = counts.setdefault(pub.topic_name, [0])
+            c = counts.setdefault(pub.topic_name, [0, 0, 0])
             publish = pub.publish
-
-            def counted(msg, _publish=publish, _c=c):
-                _c[0] += 1
-                _publish(msg)
+            if cost:
+                def counted(msg, _publish=publish, _c=c, _pc=time.perf_counter_ns, _tt=time.thread_time_ns):
+                    t0, c0 = _pc(), _tt()
+                    _publish(msg)
+                    _c[1] += _pc() - t0
+                    _c[2] += _tt() - c0
+                    _c[0] += 1
+            else:
+                def counted(msg, _publish=publish, _c=c):
+                    _c[0] += 1
+                    _publish(msg)
             pub.publish = counted
     return counts
 
@@ -112,7 +130,8 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
             nodes.append(f(stopper))
         for n in nodes:
             ex.add_node(n)
-        published = count_publishes(nodes)
+        publish_cost = os.environ.get("QUADMANIP_PUBLISH_COST", "0") == "1"
+        published = count_publishes(nodes, cost=publish_cost)
         if executor == "lean":
             loop = LeanLoop(ex)
             spin_once = loop.spin_once
@@ -140,8 +159,13 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
         while time.monotonic() < t_end:
             spin_once(0.02)
         print("PUBLISHED " + json.dumps({t: c[0] for t, c in published.items()}), flush=True)
+        if publish_cost:
+            print("PUBLISH_COST " + json.dumps({t: {"wall_us": round(c[1] / c[0] / 1e3, 1), "cpu_us": round(c[2] / c[0] / 1e3, 1)}
+                                                 for t, c in published.items() if c[0]}), flush=True)
         if loop is not None:
             print("EXECUTOR_STATS " + json.dumps(loop.stats_us()), flush=True)
+            if loop.bus is not None:
+                print("LOCAL_DELIVERY " + json.dumps(loop.bus.describe()), flush=True)
     finally:
         if loop is not None:
             loop.close()
@@ -190,8 +214,8 @@ class LeanExecutor(SingleThreadedExecutor):
 class LeanLoop:
     """The per-tick path of ``QUADMANIP_EXECUTOR=lean``: one rcl wait set over every subscription and
     timer of the executor's nodes, kept (handles entered once) until an entity is created or
-    destroyed; after a wait, each ready timer is called and each ready subscription is emptied
-    (take + callback until nothing is queued), without Python-side tasks, generators or per-call
+    destroyed; after a wait, each ready timer is called and one message is taken from each ready
+    subscription (take + callback; fair between topics), without Python-side tasks, generators or per-call
     wait-set construction. Services (parameter services), clients, guard conditions and waitables
     (QoS event handlers) are polled every ``slow_period_s`` through a second, zero-timeout wait set.
 
@@ -199,10 +223,19 @@ class LeanLoop:
     thread). ``stats``: per node, µs spent in takes and in callbacks and their counts (printed by
     ``run_nodes`` as ``EXECUTOR_STATS``)."""
 
-    def __init__(self, executor: LeanExecutor, slow_period_s: float = 0.1):
+    def __init__(self, executor: LeanExecutor, slow_period_s: float = 0.1, local: bool | None = None):
         from rclpy.impl.implementation_singleton import rclpy_implementation
         self._rclpy = rclpy_implementation
         self.ex = executor
+        if local is None:
+            local = local_delivery_enabled()
+        self.bus = LocalBus() if local else None
+        # Busy-poll for up to spin_ns before a blocking wait (QUADMANIP_SPIN_US, default 0 = off). On a
+        # VM whose idle vCPUs halt, the first DDS call after a blocking wait costs several times a
+        # warm one (docs/performance.md, "Wake-ups"); polling keeps the thread warm while the next
+        # message is due soon, at the price of the CPU spent polling.
+        self.spin_ns = int(float(os.environ.get("QUADMANIP_SPIN_US", "0")) * 1e3)
+        self.spin_misses = 0
         self.slow_period_ns = int(slow_period_s * 1e9)
         self.stats: dict[str, list] = {}
         self._stack = None
@@ -242,8 +275,13 @@ class LeanLoop:
         stack.enter_context(self.ex.context.handle)
         self._stack = stack
         ctx = self.ex.context.handle
+        skip, fanout = set(), {}
+        if self.bus is not None:
+            skip, fanout = self.bus.build(self.ex.order, lambda n: self.stats[n.get_name()])
+        subs = [(s, st) for s, st in subs if id(s) not in skip]
         self._subs = {s.handle.pointer: (s, st, s.handle, s.msg_type, s.raw,
-                                         s._callback_type is not s.CallbackType.MessageOnly)
+                                         s._callback_type is not s.CallbackType.MessageOnly,
+                                         fanout.get(id(s)))
                       for s, st in subs}
         self._timers = {t.handle.pointer: (t, st) for t, st in timers}
         self._sub_handles = [v[2] for v in self._subs.values()]
@@ -262,16 +300,34 @@ class LeanLoop:
     def spin_once(self, timeout_s: float) -> None:
         if self.ex.stale or self._stack is None:
             self._build()
+        if self.bus is not None and self.bus.queue:     # left by a turn cut short by a rebuild
+            self.bus.drain()
         pc = time.perf_counter_ns
         ws = self._ws
-        ws.clear_entities()
-        for h in self._sub_handles:
-            ws.add_subscription(h)
-        for h in self._timer_handles:
-            ws.add_timer(h)
-        ws.wait(int(timeout_s * 1e9))
-        ready_t = ws.get_ready_entities("timer")
-        ready_s = ws.get_ready_entities("subscription")
+        bus = self.bus
+        timeout_ns = 0 if bus is not None and bus.queue else int(timeout_s * 1e9)
+        spin_until = pc() + self.spin_ns if self.spin_ns and timeout_ns else 0
+        while True:
+            ws.clear_entities()
+            for h in self._sub_handles:
+                ws.add_subscription(h)
+            for h in self._timer_handles:
+                ws.add_timer(h)
+            if spin_until:                  # poll (zero-timeout waits) before blocking, see spin_ns
+                ws.wait(0)
+                ready_t = ws.get_ready_entities("timer")
+                ready_s = ws.get_ready_entities("subscription")
+                if ready_t or ready_s:
+                    break
+                if pc() < spin_until:
+                    continue
+                spin_until = 0
+                self.spin_misses += 1
+                continue
+            ws.wait(timeout_ns)
+            ready_t = ws.get_ready_entities("timer")
+            ready_s = ws.get_ready_entities("subscription")
+            break
         for ptr in ready_t:
             tmr, st = self._timers[ptr]
             h = tmr.handle
@@ -282,27 +338,41 @@ class LeanLoop:
             tmr.callback()
             st[1] += pc() - t0
             st[3] += 1
+            if bus is not None and bus.queue:
+                bus.drain()
             if self.ex.stale:
                 return
+        # one take per ready subscription per turn (as rclpy's executors do): taking one subscription
+        # empty let a topic that is refilled while it is served (the lockstep measurement: the next
+        # one comes as soon as this one is answered) starve the others until their keep-last queues
+        # overflowed (tests/test_fuzz_nodes.py lost console references that way)
         for ptr in ready_s:
-            sub, st, h, cls, raw, with_info = self._subs[ptr]
-            cb = sub.callback
-            while True:
-                t0 = pc()
-                taken = h.take_message(cls, raw)
-                t1 = pc()
-                st[0] += t1 - t0
-                if taken is None:
-                    break
-                st[2] += 1
+            sub, st, h, cls, raw, with_info, fan = self._subs[ptr]
+            t0 = pc()
+            taken = h.take_message(cls, raw)
+            t1 = pc()
+            st[0] += t1 - t0
+            if taken is None:
+                continue
+            st[2] += 1
+            if fan is not None:             # one take, every local subscriber of the topic
+                msg = taken[0]
+                for fcb, fst in fan:
+                    t2 = pc()
+                    fcb(msg)
+                    fst[1] += pc() - t2
+                    fst[3] += 1
+            else:
                 if with_info:
-                    cb(taken[0], taken[1])
+                    sub.callback(taken[0], taken[1])
                 else:
-                    cb(taken[0])
+                    sub.callback(taken[0])
                 st[1] += pc() - t1
                 st[3] += 1
-                if self.ex.stale:
-                    return
+            if bus is not None and bus.queue:
+                bus.drain()
+            if self.ex.stale:
+                return
         now = pc()
         if now >= self._next_slow:
             self._next_slow = now + self.slow_period_ns

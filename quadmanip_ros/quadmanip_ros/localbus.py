@@ -1,0 +1,161 @@
+"""Process-local delivery for the lean loop: what ROS 2 composition's intra-process communication does
+in rclcpp, for the nodes that one rclpy process hosts (a container of the `aircraft` deployment, the
+`single` deployment).
+
+Without it every message between two nodes of one process goes through DDS: the publisher's
+delivery to the reader, a receive or listener thread, a wake-up of the wait set, and a `take` that
+converts the C message into a new Python object (~30 µs, measured in docs/performance.md). And a
+topic read by four nodes of one process (the measurement, in the flight-computer container) is
+delivered, taken and deserialised four times.
+
+``LocalBus.build(nodes)`` looks at the publishers and subscriptions of the process's nodes and
+decides, per topic (volatile durability, message-only callbacks, not raw):
+
+- the topic has a publisher in this process: the publisher's ``publish`` is wrapped so that it still
+  publishes to DDS (the recorder, other processes, consoles) and, in addition, queues a copy of the
+  message (``clone``: the nodes fill preallocated messages in place) for every local subscription;
+  those subscriptions are left out of the lean loop's wait set;
+- the topic is published elsewhere and read by several nodes here: one subscription is taken (the
+  first, in node order) and its message handed to every local callback, in node order; the others
+  are left out of the wait set.
+
+The DDS subscriptions are not destroyed, so the graph (matching, readiness barrier, `count_subscribers`)
+is the same in every deployment; the readers left out of the wait set keep their last `depth`
+samples (keep-last history: nothing blocks) and are never taken. Limitation, documented in
+docs/performance.md: a subscriber of a topic that is published inside its own process does not hear
+publishers of that topic in other processes (every loop topic of quadmanip has one publisher).
+
+The lean loop calls ``drain()`` after each callback (and waits with a zero timeout while the queue
+is not empty): the queue is FIFO, each message goes to its
+callbacks in node order, and messages published while draining are appended and drained too (no
+re-entrant callbacks). Subscribers get the same message object (they must not modify it; the nodes
+only read their inputs).
+"""
+from __future__ import annotations
+
+import array
+import time
+from collections import deque
+
+import numpy as np
+from rclpy.qos import DurabilityPolicy
+
+_PLANS: dict = {}
+
+
+def _plan(cls):
+    plan = _PLANS.get(cls)
+    if plan is None:
+        plan = []
+        for slot in cls.__slots__:
+            plan.append(slot)
+        _PLANS[cls] = plan = tuple(plan)
+    return plan
+
+
+def clone(msg):
+    """A copy of a generated rosidl message that shares no mutable state with ``msg`` (numpy arrays,
+    array.array and list fields copied, nested messages cloned), without the generated constructors
+    and setters (the slots are copied as they are: ``msg`` already passed its setters)."""
+    cls = type(msg)
+    new = cls.__new__(cls)
+    for slot in _plan(cls):
+        v = getattr(msg, slot)
+        t = type(v)
+        if t is np.ndarray:
+            v = v.copy()
+        elif t is list:
+            v = [clone(x) if hasattr(type(x), "_fields_and_field_types") else x for x in v]
+        elif t is array.array:
+            v = array.array(v.typecode, v)
+        elif hasattr(t, "_fields_and_field_types"):
+            v = clone(v)
+        setattr(new, slot, v)
+    return new
+
+
+def _eligible_sub(sub) -> bool:
+    return (not sub.raw and sub._callback_type is sub.CallbackType.MessageOnly
+            and sub.qos_profile.durability == DurabilityPolicy.VOLATILE)
+
+
+def _eligible_pub(pub) -> bool:
+    return pub.qos_profile.durability == DurabilityPolicy.VOLATILE
+
+
+class LocalBus:
+    """The routes of one process (see the module docstring). ``stats`` rows are the lean loop's
+    per-node ``[take ns, callback ns, takes, calls]`` lists, so local deliveries count as callbacks
+    of the receiving node."""
+
+    def __init__(self):
+        self.queue: deque = deque()
+        self._orig_publish: dict[int, object] = {}
+        self.local_topics: dict[str, int] = {}      # topic -> local subscriptions fed by local publishers
+        self.fanout_topics: dict[str, int] = {}     # topic -> local subscriptions fed by one DDS take
+        self.delivered = 0
+
+    def build(self, nodes, stats_of) -> tuple[set, dict]:
+        """Route the topics of ``nodes``. Returns (``skip``: ids of the subscriptions the wait set must
+        leave out, ``fanout``: id of the one subscription taken for a fanned-out topic -> the list of
+        (callback, stats row) to call with its message)."""
+        subs: dict[tuple, list] = {}
+        pubs: dict[tuple, list] = {}
+        for node in nodes:
+            st = stats_of(node)
+            for s in node.subscriptions:
+                if _eligible_sub(s):
+                    subs.setdefault((s.topic_name, s.msg_type), []).append((s, st))
+            for p in node.publishers:
+                if _eligible_pub(p):
+                    pubs.setdefault((p.topic_name, p.msg_type), []).append(p)
+        # restore every publisher wrapped by an earlier build
+        for node in nodes:
+            for p in node.publishers:
+                orig = self._orig_publish.get(id(p))
+                if orig is not None:
+                    p.publish = orig
+        skip: set = set()
+        fanout: dict = {}
+        self.local_topics, self.fanout_topics = {}, {}
+        for key, readers in subs.items():
+            targets = [(s.callback, st) for s, st in readers]
+            if key in pubs:
+                for p in pubs[key]:
+                    self._wrap(p, targets)
+                skip.update(id(s) for s, _ in readers)
+                self.local_topics[key[0]] = len(readers)
+            elif len(readers) > 1:
+                first = readers[0][0]
+                fanout[id(first)] = targets
+                skip.update(id(s) for s, _ in readers[1:])
+                self.fanout_topics[key[0]] = len(readers)
+        return skip, fanout
+
+    def _wrap(self, pub, targets) -> None:
+        orig = self._orig_publish.setdefault(id(pub), pub.publish)
+        queue = self.queue
+
+        def publish(msg, _orig=orig, _targets=targets, _append=queue.append):
+            _orig(msg)
+            if not isinstance(msg, bytes):
+                _append((_targets, clone(msg)))
+        pub.publish = publish
+
+    def drain(self, budget_ns: int = 2_000_000, pc=time.perf_counter_ns) -> None:
+        """Deliver queued messages until the queue is empty or ``budget_ns`` of wall time has passed
+        (in the `single` deployment the whole lockstep loop is local: without a budget the timers and
+        services of the process would wait until the run ends)."""
+        q = self.queue
+        t_end = pc() + budget_ns
+        while q and pc() < t_end:
+            targets, msg = q.popleft()
+            for cb, st in targets:
+                t0 = pc()
+                cb(msg)
+                st[1] += pc() - t0
+                st[3] += 1
+            self.delivered += 1
+
+    def describe(self) -> dict:
+        return {"local": dict(self.local_topics), "fanout": dict(self.fanout_topics), "delivered": self.delivered}

@@ -1,0 +1,136 @@
+"""Process-local delivery of the lean loop (``quadmanip_ros.localbus``): a message published by a node of
+the process reaches the process's subscribers exactly once each, in publish order, as an independent
+copy, without a DDS take; a topic published elsewhere and read by several nodes is taken once and
+handed to each; the recorder side (DDS) still gets every message."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.ros
+
+
+def test_clone_is_independent():
+    from geometry_msgs.msg import WrenchStamped
+
+    from quadmanip_msgs.msg import Measurement
+    from quadmanip_ros.localbus import clone
+
+    m = Measurement()
+    m.header.frame_id = "world"
+    m.header.stamp.sec, m.header.stamp.nanosec = 3, 250
+    m.q = np.arange(8, dtype=float)
+    m.tick = 7
+    c = clone(m)
+    assert c == m and c is not m and c.header is not m.header and c.header.stamp is not m.header.stamp
+    m.q[0] = 99.0
+    m.header.stamp.sec = 4
+    m.tick = 8
+    assert c.q[0] == 0.0 and c.header.stamp.sec == 3 and c.tick == 7
+    w = WrenchStamped()
+    w.wrench.force.x = 1.5
+    cw = clone(w)
+    w.wrench.force.x = 2.0
+    assert cw.wrench.force.x == 1.5 and cw.wrench.force is not w.wrench.force
+
+
+def _spin_until(loop, cond, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while not cond() and time.monotonic() < deadline:
+        loop.spin_once(0.01)
+    return cond()
+
+
+def test_local_and_fanout_delivery(rclpy_context):
+    from rclpy.node import Node
+
+    from quadmanip_msgs.msg import Measurement
+    from quadmanip_ros import topics
+    from quadmanip_ros.spin import LeanExecutor, LeanLoop
+
+    qos = topics.reliable()
+    ctx = rclpy_context
+    src = Node("src", context=ctx)            # in the process, but not in the loop: a DDS publisher
+    a = Node("a", context=ctx)
+    b = Node("b", context=ctx)
+    pub_local = a.create_publisher(Measurement, "local_topic", qos)
+    got_local, got_fan_a, got_fan_b, got_dds = [], [], [], []
+    b.create_subscription(Measurement, "local_topic", lambda m: got_local.append(m), qos)
+    a.create_subscription(Measurement, "fan_topic", lambda m: got_fan_a.append(m), qos)
+    b.create_subscription(Measurement, "fan_topic", lambda m: got_fan_b.append(m), qos)
+    pub_fan = src.create_publisher(Measurement, "fan_topic", qos)
+    # a reader outside the loop's nodes: what the recorder sees over DDS
+    tap = Node("tap", context=ctx)
+    tap.create_subscription(Measurement, "local_topic", lambda m: got_dds.append(m.tick), qos)
+    tap_ex = LeanExecutor(context=ctx)
+    tap_ex.add_node(tap)
+    tap_loop = LeanLoop(tap_ex, local=False)
+
+    ex = LeanExecutor(context=ctx)
+    ex.add_node(a)
+    ex.add_node(b)
+    loop = LeanLoop(ex, local=True)
+    try:
+        loop.spin_once(0.0)
+        assert loop.bus.local_topics == {"/local_topic": 1}
+        assert loop.bus.fanout_topics == {"/fan_topic": 2}
+        assert _spin_until(loop, lambda: pub_local.get_subscription_count() >= 2 and
+                           pub_fan.get_subscription_count() >= 2)
+        msg = Measurement()
+        for k in range(50):                   # one preallocated message, refilled: copies must not alias
+            msg.tick = k
+            msg.q = np.full(8, float(k))
+            pub_local.publish(msg)
+            pub_fan.publish(msg)
+        assert _spin_until(loop, lambda: len(got_local) == 50 and len(got_fan_a) == 50 and len(got_fan_b) == 50)
+        assert _spin_until(tap_loop, lambda: len(got_dds) == 50)
+        for _ in range(20):                   # nothing more arrives: no duplicate over DDS
+            loop.spin_once(0.01)
+        assert [m.tick for m in got_local] == list(range(50))
+        assert all(m.q[0] == m.tick for m in got_local)
+        assert [m.tick for m in got_fan_a] == list(range(50)) == [m.tick for m in got_fan_b]
+        assert got_dds == list(range(50))
+        st = loop.stats_us()
+        assert st["b"]["takes"] == 0               # local: delivered without a DDS take
+        assert st["a"]["takes"] == 50              # fan-out: one take per message, by the first node
+        assert st["b"]["calls"] == 100 and st["a"]["calls"] == 50
+        assert loop.bus.delivered == 50
+    finally:
+        loop.close()
+        tap_loop.close()
+        for n in (src, a, b, tap):
+            n.destroy_node()
+
+
+def test_local_delivery_off_takes_every_message(rclpy_context):
+    from rclpy.node import Node
+
+    from quadmanip_msgs.msg import Measurement
+    from quadmanip_ros import topics
+    from quadmanip_ros.spin import LeanExecutor, LeanLoop
+
+    qos = topics.reliable()
+    ctx = rclpy_context
+    a = Node("a2", context=ctx)
+    b = Node("b2", context=ctx)
+    pub = a.create_publisher(Measurement, "t2", qos)
+    got = []
+    b.create_subscription(Measurement, "t2", lambda m: got.append(m.tick), qos)
+    ex = LeanExecutor(context=ctx)
+    ex.add_node(a)
+    ex.add_node(b)
+    loop = LeanLoop(ex, local=False)
+    try:
+        assert _spin_until(loop, lambda: pub.get_subscription_count() >= 1)
+        for k in range(20):
+            m = Measurement()
+            m.tick = k
+            pub.publish(m)
+        assert _spin_until(loop, lambda: len(got) == 20)
+        assert got == list(range(20)) and loop.stats_us()["b2"]["takes"] == 20 and loop.bus is None
+    finally:
+        loop.close()
+        a.destroy_node()
+        b.destroy_node()
