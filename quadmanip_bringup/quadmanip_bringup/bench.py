@@ -284,16 +284,35 @@ _LOG_T = re.compile(r"\[(\d+\.\d+)\]")
 # A variant of the ROS graph: the executor of every node process (QUADMANIP_EXECUTOR) and the
 # Fast DDS publication mode (RMW_FASTRTPS_PUBLICATION_MODE), both set explicitly for each run.
 VARIANTS = {
-    "baseline": {"QUADMANIP_EXECUTOR": "single", "RMW_FASTRTPS_PUBLICATION_MODE": "ASYNCHRONOUS"},
-    "events": {"QUADMANIP_EXECUTOR": "events", "RMW_FASTRTPS_PUBLICATION_MODE": "ASYNCHRONOUS"},
-    "lean": {"QUADMANIP_EXECUTOR": "lean", "RMW_FASTRTPS_PUBLICATION_MODE": "ASYNCHRONOUS"},
-    "lean_sync": {"QUADMANIP_EXECUTOR": "lean", "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS"},
-    "single_sync": {"QUADMANIP_EXECUTOR": "single", "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS"},
+    "baseline": {"QUADMANIP_EXECUTOR": "single", "RMW_FASTRTPS_PUBLICATION_MODE": "ASYNCHRONOUS",
+                 "QUADMANIP_LOCAL_DELIVERY": "0"},
+    "events": {"QUADMANIP_EXECUTOR": "events", "RMW_FASTRTPS_PUBLICATION_MODE": "ASYNCHRONOUS",
+               "QUADMANIP_LOCAL_DELIVERY": "0"},
+    "lean": {"QUADMANIP_EXECUTOR": "lean", "RMW_FASTRTPS_PUBLICATION_MODE": "ASYNCHRONOUS",
+             "QUADMANIP_LOCAL_DELIVERY": "0"},
+    "lean_sync": {"QUADMANIP_EXECUTOR": "lean", "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS",
+                  "QUADMANIP_LOCAL_DELIVERY": "0"},
+    "single_sync": {"QUADMANIP_EXECUTOR": "single", "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS",
+                    "QUADMANIP_LOCAL_DELIVERY": "0"},
+    # the lean loop with process-local delivery (quadmanip_ros.localbus): the default since it was measured
+    "lean_local": {"QUADMANIP_EXECUTOR": "lean", "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS",
+                   "QUADMANIP_LOCAL_DELIVERY": "1"},
+    "lean_local_spin": {"QUADMANIP_EXECUTOR": "lean", "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS",
+                        "QUADMANIP_LOCAL_DELIVERY": "1", "QUADMANIP_SPIN_US": "1000"},
+    "lean_local_nice": {"QUADMANIP_EXECUTOR": "lean", "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS",
+                        "QUADMANIP_LOCAL_DELIVERY": "1", "QUADMANIP_RECORDER_NICE": "10"},
+    "lean_local_split": {"QUADMANIP_EXECUTOR": "lean", "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS",
+                         "QUADMANIP_LOCAL_DELIVERY": "1", "QUADMANIP_CPU_AFFINITY": "split"},
+    "lean_local_split_spin": {"QUADMANIP_EXECUTOR": "lean", "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS",
+                              "QUADMANIP_LOCAL_DELIVERY": "1", "QUADMANIP_CPU_AFFINITY": "split",
+                              "QUADMANIP_SPIN_US": "1000"},
+    "lean_local_async": {"QUADMANIP_EXECUTOR": "lean", "RMW_FASTRTPS_PUBLICATION_MODE": "ASYNCHRONOUS",
+                         "QUADMANIP_LOCAL_DELIVERY": "1"},
 }
 BASELINE = "baseline"
-DEFAULT_VARIANTS = ("baseline", "events", "lean", "lean_sync")
-REALTIME_VARIANTS = ("baseline", "lean_sync")
-SOAK_VARIANT = "lean_sync"
+DEFAULT_VARIANTS = ("baseline", "events", "lean_sync", "lean_local")
+REALTIME_VARIANTS = ("baseline", "lean_local")
+SOAK_VARIANT = "lean_local"
 # loop hops: (name, from topic, to topic, tick offset of 'to' relative to 'from')
 HOPS = (("impedance: measurement -> joint_accel_cmd", "/quadmanip/sim/measurement",
          "/quadmanip/control/joint_accel_cmd", 0),
@@ -399,12 +418,15 @@ def ros_run(scenario, deploy: str, workdir: pathlib.Path, record: bool = True, v
     env = VARIANTS[variant]
     out = workdir / f"ros-{clock}-{deploy}-{variant}-{'rec' if record else 'norec'}"
     base = {"variant": variant, "executor": env["QUADMANIP_EXECUTOR"],
-            "publication_mode": env["RMW_FASTRTPS_PUBLICATION_MODE"], "clock": clock, "record": record,
-            "deploy": deploy, "recorder_nice": (10 if clock == "realtime" else 0) if recorder_nice is None
-            else recorder_nice}
+            "publication_mode": env["RMW_FASTRTPS_PUBLICATION_MODE"],
+            "local_delivery": env.get("QUADMANIP_LOCAL_DELIVERY") == "1", "clock": clock, "record": record,
+            "deploy": deploy, "recorder_nice": None if recorder_nice is None else recorder_nice}
     t0 = time.monotonic()
     saved = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
+    if base["recorder_nice"] is None:
+        from .runner import default_recorder_nice
+        base["recorder_nice"] = default_recorder_nice(clock)
     sampler = ProcSampler(sample_s)
     try:
         with sampler:
@@ -629,7 +651,8 @@ def markdown(r: dict[str, Any]) -> str:
              f"{m['pinocchio']}, {m['rmw']}; commit {r.get('git')}. Scenario {s['name']!r} (seed {s['seed']}).",
              "", "Variants (environment of every node process): " + "; ".join(
                  f"`{v}` = {e['QUADMANIP_EXECUTOR']} executor, {e['RMW_FASTRTPS_PUBLICATION_MODE'].lower()} "
-                 "publication" for v, e in r.get("variants", {}).items()), ""]
+                 f"publication{', local delivery' if e.get('QUADMANIP_LOCAL_DELIVERY') == '1' else ''}"
+                 for v, e in r.get("variants", {}).items()), ""]
     if "engine" in r:
         e = r["engine"]
         lines += ["## In-process engine (sim s / wall s)", "", "| what | sim s | wall s | real-time factor | target |",

@@ -44,11 +44,43 @@ class Proc:
     log: pathlib.Path
 
 
-def _start(name: str, cmd: list[str], env: dict, logdir: pathlib.Path, nice: int = 0) -> Proc:
+def default_recorder_nice(clock: str) -> int:
+    """The recorder's nice value: ``QUADMANIP_RECORDER_NICE``, else 10 in realtime (off the control
+    path) and 0 in lockstep."""
+    env = os.environ.get("QUADMANIP_RECORDER_NICE")
+    return int(env) if env not in (None, "") else (10 if clock == "realtime" else 0)
+
+
+def cpu_plan(mode: str | None = None) -> dict[str, set] | None:
+    """CPU affinity of the run's processes (``QUADMANIP_CPU_AFFINITY``): ``none`` (default) leaves it
+    to the scheduler; ``split`` puts the plant and the recorder on the first CPU this process may use
+    and every controller process on the others, so that a message that wakes the other side of the
+    loop does not preempt the sender on its own CPU (docs/performance.md, "Wake-ups"). Needs 2 CPUs."""
+    mode = (os.environ.get("QUADMANIP_CPU_AFFINITY", "none") if mode is None else mode) or "none"
+    if mode == "none":
+        return None
+    modes = ("split", "split-recorder-free", "split-recorder-controllers")
+    if mode not in modes:
+        raise RunError(f"QUADMANIP_CPU_AFFINITY={mode!r}: must be 'none' or one of {', '.join(modes)}")
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        return None
+    rec = {"split": {cpus[0]}, "split-recorder-free": None, "split-recorder-controllers": set(cpus[1:])}[mode]
+    return {"plant": {cpus[0]}, "recorder": rec, "controllers": set(cpus[1:])}
+
+
+def _start(name: str, cmd: list[str], env: dict, logdir: pathlib.Path, nice: int = 0,
+           cpus: set | None = None) -> Proc:
     log = logdir / f"{name}.log"
     f = open(log, "w")
+
+    def pre():
+        if nice:
+            os.nice(nice)
+        if cpus:
+            os.sched_setaffinity(0, cpus)
     p = subprocess.Popen(cmd, env=env, stdout=f, stderr=subprocess.STDOUT, start_new_session=True,
-                         preexec_fn=(lambda: os.nice(nice)) if nice else None)
+                         preexec_fn=pre if (nice or cpus) else None)
     return Proc(name, p, log)
 
 
@@ -135,6 +167,7 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
                 "-p", "graph_settle:=1.5",
                 "-p", f"wait_for_subscribers:={MEASUREMENT_SUBSCRIBERS if record else MEASUREMENT_SUBSCRIBERS - 1}"]
     procs: list[Proc] = []
+    plan = cpu_plan() or {}
     t_start = time.monotonic()
     try:
         if record:
@@ -147,7 +180,8 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
             # realtime: the recorder is off the control path; a lower CPU priority lets the plant and the
             # controllers run first when the cores are short (its 1000-deep queues absorb the wait)
             rec = _start("recorder", rec_cmd, env, logdir,
-                         nice=(10 if clock == "realtime" else 0) if recorder_nice is None else recorder_nice)
+                         nice=default_recorder_nice(clock) if recorder_nice is None else recorder_nice,
+                         cpus=plan.get("recorder"))
             procs.append(rec)
             deadline = time.monotonic() + 60
             while "RECORDER_READY" not in rec.log.read_text(errors="replace"):
@@ -159,7 +193,7 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
         for group in DEPLOYMENTS[deploy]:
             name = "+".join(group)
             cmd = [sys.executable, "-m", "quadmanip_bringup.container", *group, "--", *ros_args()]
-            p = _start(name, cmd, env, logdir)
+            p = _start(name, cmd, env, logdir, cpus=plan.get("plant" if "plant" in group else "controllers"))
             procs.append(p)
             if "plant" in group:
                 plant_proc = p
