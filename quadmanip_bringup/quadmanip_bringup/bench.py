@@ -281,33 +281,29 @@ class ProcSampler:
 
 # ---------------------------------------------------------------------------------------- ROS graph
 _LOG_T = re.compile(r"\[(\d+\.\d+)\]")
-# A variant of the ROS graph: the executor of every node process (QUADMANIP_EXECUTOR) and the
-# Fast DDS publication mode (RMW_FASTRTPS_PUBLICATION_MODE), both set explicitly for each run.
+# A variant of the ROS graph: the environment of every process of the run, set explicitly for each
+# run: the executor (QUADMANIP_EXECUTOR), Fast DDS's publication mode (RMW_FASTRTPS_PUBLICATION_MODE),
+# process-local delivery (QUADMANIP_LOCAL_DELIVERY), and the opt-in knobs of docs/performance.md
+# ("Local delivery and wake-ups"): polling before blocking, CPU affinity, the recorder's nice value.
+def _variant(executor: str, mode: str, local: bool, **knobs: str) -> dict[str, str]:
+    return {"QUADMANIP_EXECUTOR": executor, "RMW_FASTRTPS_PUBLICATION_MODE": mode,
+            "QUADMANIP_LOCAL_DELIVERY": "1" if local else "0", **knobs}
+
+
+_A, _S = "ASYNCHRONOUS", "SYNCHRONOUS"
 VARIANTS = {
-    "baseline": {"QUADMANIP_EXECUTOR": "single", "RMW_FASTRTPS_PUBLICATION_MODE": "ASYNCHRONOUS",
-                 "QUADMANIP_LOCAL_DELIVERY": "0"},
-    "events": {"QUADMANIP_EXECUTOR": "events", "RMW_FASTRTPS_PUBLICATION_MODE": "ASYNCHRONOUS",
-               "QUADMANIP_LOCAL_DELIVERY": "0"},
-    "lean": {"QUADMANIP_EXECUTOR": "lean", "RMW_FASTRTPS_PUBLICATION_MODE": "ASYNCHRONOUS",
-             "QUADMANIP_LOCAL_DELIVERY": "0"},
-    "lean_sync": {"QUADMANIP_EXECUTOR": "lean", "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS",
-                  "QUADMANIP_LOCAL_DELIVERY": "0"},
-    "single_sync": {"QUADMANIP_EXECUTOR": "single", "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS",
-                    "QUADMANIP_LOCAL_DELIVERY": "0"},
+    "baseline": _variant("single", _A, False),
+    "events": _variant("events", _A, False),
+    "lean": _variant("lean", _A, False),
+    "lean_sync": _variant("lean", _S, False),
+    "single_sync": _variant("single", _S, False),
     # the lean loop with process-local delivery (quadmanip_ros.localbus): the default since it was measured
-    "lean_local": {"QUADMANIP_EXECUTOR": "lean", "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS",
-                   "QUADMANIP_LOCAL_DELIVERY": "1"},
-    "lean_local_spin": {"QUADMANIP_EXECUTOR": "lean", "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS",
-                        "QUADMANIP_LOCAL_DELIVERY": "1", "QUADMANIP_SPIN_US": "1000"},
-    "lean_local_nice": {"QUADMANIP_EXECUTOR": "lean", "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS",
-                        "QUADMANIP_LOCAL_DELIVERY": "1", "QUADMANIP_RECORDER_NICE": "10"},
-    "lean_local_split": {"QUADMANIP_EXECUTOR": "lean", "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS",
-                         "QUADMANIP_LOCAL_DELIVERY": "1", "QUADMANIP_CPU_AFFINITY": "split"},
-    "lean_local_split_spin": {"QUADMANIP_EXECUTOR": "lean", "RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS",
-                              "QUADMANIP_LOCAL_DELIVERY": "1", "QUADMANIP_CPU_AFFINITY": "split",
-                              "QUADMANIP_SPIN_US": "1000"},
-    "lean_local_async": {"QUADMANIP_EXECUTOR": "lean", "RMW_FASTRTPS_PUBLICATION_MODE": "ASYNCHRONOUS",
-                         "QUADMANIP_LOCAL_DELIVERY": "1"},
+    "lean_local": _variant("lean", _S, True),
+    "lean_local_async": _variant("lean", _A, True),
+    "lean_local_spin": _variant("lean", _S, True, QUADMANIP_SPIN_US="1000"),
+    "lean_local_nice": _variant("lean", _S, True, QUADMANIP_RECORDER_NICE="10"),
+    "lean_local_split": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split"),
+    "lean_local_split_spin": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split", QUADMANIP_SPIN_US="1000"),
 }
 BASELINE = "baseline"
 DEFAULT_VARIANTS = ("baseline", "events", "lean_sync", "lean_local")
