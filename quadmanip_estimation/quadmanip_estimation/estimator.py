@@ -30,6 +30,17 @@ explained as contact. A 10 % inertia increase folds into it too (c -> 1 - 0.9/1.
 Needs ``inertial_parameters = 'none'`` (else c is the overall scale of h, not identifiable). Cost: c
 trades against S_z on a slow trajectory, so the steady z estimate is noisier (measured in the tests).
 
+Per-block forgetting (``block_forgetting_scale``, default [1, 1, 1]; docs/deviations.md "End to end")
+----------------------------------------------------------------------------------------------------
+Multipliers of the FTRLS forgetting rate for the [contact (S_hat, D_hat), wind, input-effectiveness c]
+parameter blocks (the rigid-body block, when estimated, keeps 1): ftrls.py "Per-parameter forgetting".
+[1, 1, 1] (default) is the paper's single rate, bit for bit. A slow contact block and a fast c (e.g.
+[0.1, 1, 5]) keep the weakly excited contact directions from absorbing the paper's 15 s step (F_z error
+8.2 -> 0.39 N, z sag 0.29 -> 0.165 m on the engine), but they resolve the near-collinearity of c m g
+and S_z z_e by the prior instead of the data: the constant z contact force is then read as a thrust
+loss (F_z_hat ~ 0, c biased by ~F_z/(m g)), and the noise-free identification of S_z is lost (the
+synthetic tests fail). Hence opt-in, not the default.
+
 Output (eq:SPRLS_thl): F_e_hat = Y_e(chi_hat, dchi_hat) h_l_hat, with chi_hat, dchi_hat from a second
 SVF on chi_e(q_meas) (``output_bandwidth``), lag-compensated (exact for a quadratic chi_e(t)). Its
 noise reaches F_e_hat through S_c and D_c only.
@@ -73,6 +84,7 @@ _DEFAULTS: dict[str, tuple[Any, str]] = {
     'estimate_wind': (True, 'bool'),
     'warmup_time': (2.0, 'nonneg'),
     'input_effectiveness': (True, 'bool'),
+    'block_forgetting_scale': ((1.0, 1.0, 1.0), 'scale3'),
 }
 _CHOICES = {'regression_filter': ('svf', 'naive'), 'target': ('applied', 'dob'),
             'inertial_parameters': ('all', 'gravity', 'none'),
@@ -111,6 +123,15 @@ class EstimatorConfig:
             if raw not in _CHOICES[name]:
                 raise ParameterError(f'parameter {key!r} = {raw!r}: must be one of {_CHOICES[name]}')
             return raw
+        if kind == 'scale3':
+            try:
+                v3 = np.asarray(raw, dtype=float).reshape(-1)
+            except (TypeError, ValueError):
+                v3 = np.empty(0)
+            if isinstance(raw, (str, bool)) or v3.shape != (3,) or not np.all(np.isfinite(v3)) or np.any(v3 < 0.0):
+                raise ParameterError(f'parameter {key!r} = {raw!r}: must be 3 finite numbers >= 0 '
+                                     '([contact, wind, input_effectiveness])')
+            return v3.copy()
         if kind == 'bool':
             if not isinstance(raw, (bool, np.bool_)):
                 raise ParameterError(f'parameter {key!r} = {raw!r}: must be true or false')
@@ -169,9 +190,15 @@ class ContactEstimator:
             mask[self.sl_i] = [n.split('.')[1].startswith(('m_', 'mc')) or n.split('.')[1] == 'm'
                                for n in names_i]
         mask[self.sl_w] = cfg.estimate_wind
+        # per-block forgetting-rate multipliers (module docstring): rigid-body 1, contact, wind, c
+        rate_scale = np.ones(self.n_h)
+        rate_scale[self.sl_l] = cfg.block_forgetting_scale[0]
+        rate_scale[self.sl_w] = cfg.block_forgetting_scale[1]
+        if cfg.input_effectiveness:
+            rate_scale[self._n_reg] = cfg.block_forgetting_scale[2]
         self.ftrls = FTRLS(self.n_h, cfg.eta_min, cfg.gamma_g, self.dt, cfg.initial_information, h0,
                            mask=mask, mode=cfg.forgetting_mode, forgetting_period=cfg.forgetting_period,
-                           floor=cfg.information_floor)
+                           floor=cfg.information_floor, rate_scale=rate_scale)
 
         self._Mn = np.zeros(NQ)
         if cfg.target == 'dob':

@@ -55,6 +55,23 @@ lambda_min(P) >= min(lambda_min(P_0), eps), hence R <= 1/eps, and keeps P SPD by
 In continuous time this is dP/dt = -beta (P - eps I) + Y^T Y, for which
 dV/dt = -h~^T [Y^T Y + beta (P - eps I)] h~ <= 0 (eq:SPRLS_lyapd4 with eta R^-1 -> eta (R^-1 - eps I)).
 
+Per-parameter forgetting (``rate_scale``; not in the paper, docs/deviations.md "End to end")
+-----------------------------------------------------------------------------------------------
+eq:SPRLS_R forgets every direction of P at the same rate beta. Its implied random-walk model
+(process noise ~ beta R) puts the largest drift on the *least* excited parameters: on a slow
+trajectory R is large for the damping and stiffness columns, which then absorb any transient
+inconsistency of the data. ``rate_scale`` s (n_e, >= 0) gives parameter i its own rate s_i beta
+("vector forgetting", cf. Saelid & Foss 1983; Vahidi, Stefanopoulou & Peng 2005 for a slow mass and
+a fast road grade):
+
+    Lam     = diag(exp(-s_i beta dt / 2))
+    P_{k+1} = Lam P_k Lam + diag((1 - exp(-s_i beta dt)) eps) + b Y^T Y
+
+(s_i = 1 for all i is the uniform law above; s_i = 0: parameter i is never forgotten). P stays SPD
+by construction (Lam P Lam is a congruence). The h step is unchanged. The per-step bound becomes
+V_{k+1} <= (Lam h~_k)^T P_k (Lam h~_k) + floor terms: monotone in the Lam-scaled error, not in
+general in V itself for non-uniform s (P's off-diagonal terms are discounted by sqrt(a_i a_j)).
+
 Subsets and known parameters
 ----------------------------
 ``mask`` (bool, n_h) selects the parameters to estimate; the others are *known* and held at their
@@ -116,6 +133,8 @@ class FTRLS:
     floor: eps [same units as P] of the floor the forgetting pulls P towards (0 disables).
     fixed_eta: if given, a constant eta instead of eq:SPRLS_Rg.
     max_condition: reject an update whose P would have a condition estimate above this.
+    rate_scale: per-parameter multipliers s_i >= 0 of the forgetting rate (n_h entries, or n_e of
+        the estimated subset); None or all ones: the uniform eq:SPRLS_R (bit-identical).
     """
 
     def __init__(
@@ -134,6 +153,7 @@ class FTRLS:
         floor: float = 0.0,
         fixed_eta: Optional[float] = None,
         max_condition: float = 1e13,
+        rate_scale: Optional[ArrayLike] = None,
     ) -> None:
         n_h = int(n_h)
         if n_h < 1:
@@ -185,6 +205,7 @@ class FTRLS:
                 raise ValueError(f'estimation.h0: expected {n_h} finite values, got {h0a.shape}')
             self.h[:] = h0a
         self._P0 = self._initial_information(R0_inv)
+        self.rate_scale = self._rate_scale(rate_scale)
 
         ne = self.n_e
         self.R_inv = self._P0.copy()           # P = R^-1 of the estimated subset (SPD)
@@ -230,6 +251,17 @@ class FTRLS:
         except np.linalg.LinAlgError:
             raise ValueError('estimation.R0_inv: must be symmetric positive definite') from None
         return P0
+
+    def _rate_scale(self, rs: Optional[ArrayLike]) -> Optional[np.ndarray]:
+        if rs is None:
+            return None
+        a = np.asarray(rs, dtype=float).reshape(-1)
+        if a.size == self.n_h and self.n_h != self.n_e:
+            a = a[self.estimated]
+        if a.size != self.n_e or not np.all(np.isfinite(a)) or np.any(a < 0.0):
+            raise ValueError(f'FTRLS rate_scale: expected {self.n_h} or {self.n_e} finite values >= 0, '
+                             f'got {np.asarray(rs).ravel().tolist()}')
+        return None if np.all(a == 1.0) else a.copy()
 
     def reset(self, h0: Optional[ArrayLike] = None, R0_inv: Optional[ArrayLike] = None) -> None:
         """Restart from (h0, R0_inv) (defaults: the current h and the initial P_0)."""
@@ -334,11 +366,20 @@ class FTRLS:
         # -- P_{k+1} = a P + (1-a) eps I + b Y^T Y (eq:SPRLS_R integrated over dt)
         G, Pn = self._G, self._Pn
         np.dot(Ye.T, Ye, out=G)
-        np.multiply(self.R_inv, a, out=Pn)
         G *= b
-        Pn += G
-        if self.floor > 0.0 and a < 1.0:
-            Pn.reshape(-1)[::self.n_e + 1] += (1.0 - a) * self.floor
+        rs = self.rate_scale
+        if rs is None:
+            np.multiply(self.R_inv, a, out=Pn)
+            Pn += G
+            if self.floor > 0.0 and a < 1.0:
+                Pn.reshape(-1)[::self.n_e + 1] += (1.0 - a) * self.floor
+        else:
+            ai = np.exp(-bdt * rs)
+            sa = np.sqrt(ai)
+            np.multiply(self.R_inv, np.multiply.outer(sa, sa), out=Pn)
+            Pn += G
+            if self.floor > 0.0:
+                Pn.reshape(-1)[::self.n_e + 1] += (1.0 - ai) * self.floor
         # Symmetry: Y^T Y comes from BLAS syrk (numpy's A.T @ A path) and the rest is elementwise,
         # so P stays exactly symmetric; only the lower triangle is read by the Cholesky anyway.
         if not math.isfinite(float(Pn.sum())):

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import importlib.util
+import math
 import pathlib
 import sys
 
@@ -225,3 +226,45 @@ def test_input_effectiveness_with_estimated_inertia_is_refused(model):
         ContactEstimator(p, regressor=reg, kinematics=kin, inertial_parameters='all')
     est = ContactEstimator(p, regressor=reg, kinematics=kin, inertial_parameters='all', input_effectiveness=False)
     assert est.n_h == reg.n_h
+
+
+def test_block_forgetting_scale_sets_the_rate_of_each_parameter_block(model):
+    """estimation.block_forgetting_scale = [contact, wind, c] (docs/deviations.md "End to end"): the
+    multipliers reach the FTRLS per estimated parameter; [1, 1, 1] (the default) is the paper's single
+    rate, bit for bit."""
+    p, reg, kin = model
+    np.testing.assert_array_equal(p.estimation.block_forgetting_scale, [1.0, 1.0, 1.0])
+    assert ContactEstimator(p, regressor=reg, kinematics=kin).ftrls.rate_scale is None
+    # estimated (inertial_parameters 'none'): contact S (6), D (6), wind (4), c
+    est = ContactEstimator(p, regressor=reg, kinematics=kin, block_forgetting_scale=[0.1, 1.0, 5.0])
+    np.testing.assert_array_equal(est.ftrls.rate_scale, [0.1] * 12 + [1.0] * 4 + [5.0])
+    est = ContactEstimator(p, regressor=reg, kinematics=kin, block_forgetting_scale=[0.5, 2.0, 3.0],
+                           input_effectiveness=False)
+    np.testing.assert_array_equal(est.ftrls.rate_scale, [0.5] * 12 + [2.0] * 4)
+    q = p.with_overrides({'estimation.block_forgetting_scale': [0.1, 1.0, 5.0]})
+    est = ContactEstimator(q, regressor=reg, kinematics=kin)
+    np.testing.assert_array_equal(est.ftrls.rate_scale, [0.1] * 12 + [1.0] * 4 + [5.0])
+    for bad in ([1.0, 1.0], [1.0, -0.1, 1.0], 'fast', [1.0, math.inf, 1.0]):
+        with pytest.raises(ParameterError, match='estimation.block_forgetting_scale'):
+            ContactEstimator(p, regressor=reg, kinematics=kin, block_forgetting_scale=bad)
+
+
+def test_block_forgetting_against_the_single_rate_on_an_actuator_loss(model, contact_30s, capsys):
+    """The synthetic 10 % actuator loss at 10 s (as above) with a slow contact block and a fast c
+    ([0.1, 1, 5]) against the paper's single rate ([1, 1, 1], default). What it buys: right after the
+    step (10-13 s) the z contact estimate is closer to the truth and c overshoots less. What it costs
+    (why it is not the default): the near-constant z contact force is read as input loss, so c ends
+    biased and late z is worse than with the single rate."""
+    _, data = contact_30s
+    _, E_b, c_b = _run_input_loss(model, data, 0.9, 10.0, block_forgetting_scale=[0.1, 1.0, 5.0])
+    _, E_u, c_u = _run_input_loss(model, data, 0.9, 10.0)
+    w, late = slice(10000, 13000), slice(21000, None)
+    with capsys.disabled():
+        print(f"\nactuator loss 10 %, 10-13 s: max |F_z error| {E_b[w, 2].max():.4f} N (per-block) vs "
+              f"{E_u[w, 2].max():.4f} N (single rate); max c {c_b[w].max():.4f} vs {c_u[w].max():.4f}; "
+              f"21-30 s: max |F_z error| {E_b[late, 2].max():.4f} vs {E_u[late, 2].max():.4f} N, "
+              f"c(30 s) {c_b[-1]:.5f} vs {c_u[-1]:.5f}")
+    assert E_b[w, 2].max() < E_u[w, 2].max()
+    assert c_b[w].max() < c_u[w].max()
+    assert abs(c_b[-1] - 0.1) > abs(c_u[-1] - 0.1)
+    assert E_b[late, 2].max() > E_u[late, 2].max()

@@ -197,3 +197,78 @@ def test_input_validation():
     f = FTRLS(3)
     with pytest.raises(ValueError):
         f.update(np.zeros((8, 4)), np.zeros(8))
+
+
+# ------------------------------------------------------------------ per-parameter forgetting (rate_scale)
+
+def test_rate_scale_of_ones_is_the_uniform_law_bit_for_bit():
+    rng = np.random.default_rng(5)
+    n = 6
+    h = rng.standard_normal(n)
+    a = FTRLS(n, R0_inv=1e-2, floor=1e-6)
+    b = FTRLS(n, R0_inv=1e-2, floor=1e-6, rate_scale=np.ones(n))
+    for _ in range(500):
+        Y = rng.standard_normal((8, n))
+        tau = Y @ h + 0.01 * rng.standard_normal(8)
+        a.update(Y, tau)
+        b.update(Y, tau)
+    assert np.array_equal(a.h, b.h) and np.array_equal(a.R_inv, b.R_inv)
+
+
+def test_rate_scale_gives_each_parameter_its_own_memory():
+    """No excitation: R^-1_ii decays as exp(-s_i beta t) towards the floor, R^-1_ij as
+    exp(-(s_i + s_j) beta t / 2); s_i = 0 keeps parameter i's information for ever."""
+    n = 3
+    f = FTRLS(n, R0_inv=np.full((n, n), 0.5) + 0.5 * np.eye(n), floor=0.0, mode='rate', fixed_eta=1.0,
+              rate_scale=[0.0, 1.0, 4.0])
+    for _ in range(1000):                         # 1 s, beta = 1/s
+        assert f.update(np.zeros((8, n)), np.zeros(8))
+    P = f.R_inv
+    s = np.array([0.0, 1.0, 4.0])
+    expected = (np.full((n, n), 0.5) + 0.5 * np.eye(n)) * np.exp(-0.5 * np.add.outer(s, s))
+    assert np.allclose(P, expected, rtol=1e-9, atol=0.0)
+    assert P[0, 0] == 1.0
+    assert _is_spd(P)
+
+
+def test_rate_scale_slow_weak_parameter_is_not_dragged_by_a_step_of_a_fast_one(capsys):
+    """The paper-scenario failure in two parameters: tau = x_w h_w + x_c h_c, x_c ~ 1 (strongly
+    excited, the parameter that steps: c), x_w small (weakly excited, constant: the contact damping).
+    With one forgetting rate the weak parameter has the larger gain and absorbs the step of h_c;
+    with a slow rate for h_w and a fast one for h_c it stays put and h_c tracks faster."""
+    t = np.arange(0.0, 10.0, DT)
+    x_w = 0.02 * np.sin(3.0 * t)
+    x_c = 1.0 + 0.02 * np.sin(1.3 * t)
+    h_w, h_c = 0.01 + 0.0 * t, np.where(t >= 5.0, 0.2, 0.0)
+
+    def run(rate_scale):
+        f = FTRLS(2, R0_inv=1e-2, floor=1e-6, mode='rate', rate_scale=rate_scale)
+        H = np.empty((t.size, 2))
+        for k in range(t.size):
+            Y = np.array([[x_w[k], x_c[k]]])
+            f.update(Y, Y[0] @ np.array([h_w[k], h_c[k]]) * np.ones(1))
+            H[k] = f.h
+        post = t >= 5.0
+        dev_w = np.abs(H[post, 0] - 0.01).max()
+        within = np.abs(H[post, 1] - 0.2) < 0.01
+        settle = next(t[post][i] - 5.0 for i in range(within.size) if within[i:].all())
+        return dev_w, settle
+
+    dev_u, settle_u = run(None)
+    dev_b, settle_b = run([0.1, 10.0])
+    with capsys.disabled():
+        print(f"\nstep of the fast parameter: weak one off by {dev_u:.3g} (uniform) vs {dev_b:.3g} "
+              f"(rate_scale [0.1, 10]); fast one within 5 % after {settle_u:.3f} s vs {settle_b:.3f} s")
+    assert dev_b < 0.5 * dev_u
+    assert settle_b < settle_u
+
+
+def test_rate_scale_validation():
+    with pytest.raises(ValueError, match='rate_scale'):
+        FTRLS(3, rate_scale=[1.0, -1.0, 1.0])
+    with pytest.raises(ValueError, match='rate_scale'):
+        FTRLS(3, rate_scale=[1.0, 1.0])
+    with pytest.raises(ValueError, match='rate_scale'):
+        FTRLS(3, rate_scale=[1.0, math.nan, 1.0])
+    f = FTRLS(4, mask=[True, False, True, True], rate_scale=[2.0, 9.0, 0.0, 1.0])   # n_h entries
+    assert np.array_equal(f.rate_scale, [2.0, 0.0, 1.0])

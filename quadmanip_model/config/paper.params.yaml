@@ -97,3 +97,7 @@
       naive_velocity_bandwidth: 100.0  # [rad/s] g_v of the "naive" baseline [Table CP]
       warmup_time: 2.0              # [s] no FTRLS update during the SVF start transient
       input_effectiveness: true     # estimate c in tau_applied = (1 - c) B u (one more column) [chosen]
+      # forgetting-rate multipliers per parameter block [contact S_c D_c, wind, input effectiveness c]
+      # [chosen]: [1, 1, 1] = the paper's single rate. [0.1, 1, 5] removes the 15 s transient on the
+      # engine but folds the z contact force into c (deviations "End to end"): opt-in, not the default
+      block_forgetting_scale: [1.0, 1.0, 1.0]

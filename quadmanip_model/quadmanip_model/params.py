@@ -659,7 +659,10 @@ class EstimationParams(_Section):
     - ``estimate_wind``; ``target``: 'applied' (tau = B u) | 'dob' (tau_dis_hat + M_n ddq);
     - ``regression_filter``: 'svf' (W = g^n/(s+g)^n on both sides) | 'naive' (raw q, first-order g_v);
       ``svf_bandwidth`` g [rad/s], ``svf_order`` n (3..6), ``output_bandwidth`` [rad/s] of the F_e_hat
-      filter, ``naive_velocity_bandwidth`` [rad/s], ``warmup_time`` [s] without updates.
+      filter, ``naive_velocity_bandwidth`` [rad/s], ``warmup_time`` [s] without updates;
+    - ``input_effectiveness``: estimate c in tau_applied = (1 - c) B u (one more parameter);
+    - ``block_forgetting_scale`` [contact, wind, input_effectiveness] >= 0: multipliers of the forgetting
+      rate per parameter block ([1, 1, 1], default: the paper's single rate; docs/deviations.md "End to end").
     """
 
     min_forgetting_factor: float
@@ -678,6 +681,7 @@ class EstimationParams(_Section):
     naive_velocity_bandwidth: float = 100.0
     warmup_time: float = 2.0
     input_effectiveness: bool = True
+    block_forgetting_scale: Any = (1.0, 1.0, 1.0)
 
     _PREFIX: ClassVar[str] = 'estimation'
     _SPECS: ClassVar[tuple] = (
@@ -697,6 +701,7 @@ class EstimationParams(_Section):
         _Spec('naive_velocity_bandwidth', default=100.0, required=False, **_POS),
         _Spec('warmup_time', default=2.0, required=False, **_NONNEG),
         _Spec('input_effectiveness', 'bool', default=True, required=False),
+        _Spec('block_forgetting_scale', 'vector', length=(3,), lo=0.0, default=(1.0, 1.0, 1.0), required=False),
     )
 
     def _validate(self) -> None:

@@ -82,6 +82,8 @@ def test_with_overrides_copy(p):
     ('wind.enabled', 1, 'true or false'),
     ('wind.reference_altitude', 0.0, '> 0'),
     ('estimation.min_forgetting_factor', 1.5, '<= 1'),
+    ('estimation.block_forgetting_scale', [0.1, 1.0], 'length 2'),
+    ('estimation.block_forgetting_scale', [0.1, -1.0, 10.0], '>= 0'),
     ('control.dob.zeta_bandwidth', [800.0] * 6 + [1.0], 'length 7'),
 ])
 def test_invalid_values_name_key_value_and_rule(p, key, value, fragment):
