@@ -134,3 +134,47 @@ def test_local_delivery_off_takes_every_message(rclpy_context):
         loop.close()
         a.destroy_node()
         b.destroy_node()
+
+
+def test_latest_only_delivers_the_newest(rclpy_context):
+    """A latest-only subscription (the controllers' measurement in realtime) gets the newest of a
+    backlog, the rest counted as skipped; an unmarked one gets every message."""
+    from rclpy.node import Node
+
+    from quadmanip_msgs.msg import Measurement
+    from quadmanip_ros import topics
+    from quadmanip_ros.spin import LeanExecutor, LeanLoop, latest_only
+
+    qos = topics.reliable()
+    ctx = rclpy_context
+    src = Node("src3", context=ctx)
+    a = Node("a3", context=ctx)
+    b = Node("b3", context=ctx)
+    got_a, got_b = [], []
+    latest_only(a.create_subscription(Measurement, "t3", lambda m: got_a.append(m.tick), qos))
+    b.create_subscription(Measurement, "t3", lambda m: got_b.append(m.tick), qos)
+    pub = src.create_publisher(Measurement, "t3", qos)
+    ex = LeanExecutor(context=ctx)
+    ex.add_node(a)
+    ex.add_node(b)
+    loop = LeanLoop(ex, local=False)
+    try:
+        deadline = time.monotonic() + 10.0
+        while pub.get_subscription_count() < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        for k in range(30):                   # a backlog: nothing is spun while these are sent
+            m = Measurement()
+            m.tick = k
+            pub.publish(m)
+        time.sleep(0.3)
+        assert _spin_until(loop, lambda: len(got_b) == 30)
+        for _ in range(10):
+            loop.spin_once(0.01)
+        assert got_b == list(range(30))
+        assert got_a[-1] == 29 and len(got_a) < 30 and got_a == sorted(got_a)
+        st = loop.stats_us()["a3"]
+        assert st["skipped"] == 30 - len(got_a) and st["calls"] == len(got_a)
+    finally:
+        loop.close()
+        for n in (src, a, b):
+            n.destroy_node()

@@ -31,7 +31,7 @@ from quadmanip_ros import convert, topics
 from quadmanip_ros import diagnostics as diag
 from quadmanip_ros.parameters import DeclaredParams, choice, positive
 from quadmanip_ros.readiness import ReadinessAnnouncer
-from quadmanip_ros.spin import Stopper, run_nodes
+from quadmanip_ros.spin import Stopper, latest_only, run_nodes
 from quadmanip_ros.stamps import stamp_ns
 from quadmanip_ros.supervised import (ACCEL_MAX, LOCKSTEP_TIMEOUT, Q_MAX, REALTIME_TIMEOUT, LoopStats,
                                       SupervisedInputs, make_guard)
@@ -44,7 +44,7 @@ class DObNode(Node):
     def __init__(self, stopper: Stopper, name: str = "dob", namespace: str = topics.NAMESPACE, **kw):
         super().__init__(name, namespace=namespace, **kw)
         self.decl = DeclaredParams(self, ["robot", "control"], runtime=("lockstep_timeout", *TIMEOUTS.values()), extra={
-            "clock": "lockstep", "graph_recorder": False, "lockstep_timeout": LOCKSTEP_TIMEOUT,
+            "clock": "lockstep", "graph_recorder": False, "skip_backlog": True, "lockstep_timeout": LOCKSTEP_TIMEOUT,
             **{k: REALTIME_TIMEOUT for k in TIMEOUTS.values()},
             **{k: list(_EXTRA_DEFAULTS[k]) for k in HOLD_KEYS}},
             checks=[choice("clock", ("lockstep", "realtime")), positive("lockstep_timeout"),
@@ -62,7 +62,9 @@ class DObNode(Node):
         self.inputs = SupervisedInputs(self, self.clock_mode, guards, float(v("lockstep_timeout")),
                                        {n: float(v(k)) for n, k in TIMEOUTS.items()},
                                        keep_by_tick=("measurement",), on_poll=self._poll)
-        self.create_subscription(Measurement, topics.MEASUREMENT.name, self._on_meas, qos)
+        # realtime: compute on the newest measurement only, never work off a backlog (docs/integration.md)
+        latest_only(self.create_subscription(Measurement, topics.MEASUREMENT.name, self._on_meas, qos),
+                    self.clock_mode == "realtime" and bool(v("skip_backlog")))
         self.create_subscription(JointAccelCommand, topics.JOINT_ACCEL_CMD.name, self._on_acc, qos)
         self._m_u, self._m_dob = ActuatorCommand(), DObOutput()
         self._ddq_des = np.zeros(8)

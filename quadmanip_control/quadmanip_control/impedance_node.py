@@ -30,7 +30,7 @@ from quadmanip_ros import convert, topics
 from quadmanip_ros import diagnostics as diag
 from quadmanip_ros.parameters import DeclaredParams, box, choice, positive
 from quadmanip_ros.readiness import ReadinessAnnouncer
-from quadmanip_ros.spin import Stopper, run_nodes
+from quadmanip_ros.spin import Stopper, latest_only, run_nodes
 from quadmanip_ros.stamps import stamp_ns
 from quadmanip_ros.supervised import (CHI_MAX, DCHI_MAX, DDCHI_MAX, LOCKSTEP_TIMEOUT, Q_MAX, REALTIME_TIMEOUT,
                                       WRENCH_MAX, LoopStats, SupervisedInputs, make_guard)
@@ -46,7 +46,7 @@ class ImpedanceNode(Node):
         runtime = ("control.impedance.stiffness", "control.impedance.damping", "lockstep_timeout",
                    "workspace_min", "workspace_max", *TIMEOUTS.values())
         self.decl = DeclaredParams(self, ["robot", "control"], runtime=runtime, extra={
-            "clock": "lockstep", "graph_recorder": False, "lockstep_timeout": LOCKSTEP_TIMEOUT,
+            "clock": "lockstep", "graph_recorder": False, "skip_backlog": True, "lockstep_timeout": LOCKSTEP_TIMEOUT,
             **{k: REALTIME_TIMEOUT for k in TIMEOUTS.values()},
             "workspace_min": WORKSPACE_MIN, "workspace_max": WORKSPACE_MAX},
             checks=[choice("clock", ("lockstep", "realtime")), positive("lockstep_timeout"),
@@ -67,7 +67,9 @@ class ImpedanceNode(Node):
         self.inputs = SupervisedInputs(self, self.clock_mode, guards, float(v("lockstep_timeout")),
                                        {n: float(v(k)) for n, k in TIMEOUTS.items()},
                                        offsets={"estimate": -1}, on_poll=self._poll)
-        self.create_subscription(Measurement, topics.MEASUREMENT.name, self._on_meas, qos)
+        # realtime: compute on the newest measurement only, never work off a backlog (docs/integration.md)
+        latest_only(self.create_subscription(Measurement, topics.MEASUREMENT.name, self._on_meas, qos),
+                    self.clock_mode == "realtime" and bool(v("skip_backlog")))
         self.create_subscription(TaskReference, topics.REFERENCE.name, self._on_ref, qos)
         self.create_subscription(EnvironmentEstimate, topics.ENVIRONMENT_ESTIMATE.name, self._on_est, qos)
         self._out = JointAccelCommand()

@@ -24,9 +24,9 @@ from quadmanip_model.kinematics import Kinematics
 from quadmanip_msgs.msg import Measurement, TaskReference
 from quadmanip_ros import convert, topics
 from quadmanip_ros import diagnostics as diag
-from quadmanip_ros.parameters import DeclaredParams, box
+from quadmanip_ros.parameters import DeclaredParams, box, choice
 from quadmanip_ros.readiness import ReadinessAnnouncer
-from quadmanip_ros.spin import Stopper, run_nodes
+from quadmanip_ros.spin import Stopper, latest_only, run_nodes
 from quadmanip_ros.supervised import CHI_MAX, DCHI_MAX, DDCHI_MAX, Q_MAX, LoopStats, make_guard
 
 #: ReferenceValidator reasons -> diagnostics keys
@@ -38,9 +38,9 @@ class ReferenceNode(Node):
     def __init__(self, stopper: Stopper, name: str = "reference", namespace: str = topics.NAMESPACE, **kw):
         super().__init__(name, namespace=namespace, **kw)
         self.decl = DeclaredParams(self, ["robot", "sensors"], extra={
-            "scenario_file": "", "duration": 30.0, "graph_recorder": False, "workspace_min": [-5.0, -5.0, 0.05], "workspace_max": [5.0, 5.0, 5.0],
+            "scenario_file": "", "duration": 30.0, "graph_recorder": False, "clock": "lockstep", "skip_backlog": True, "workspace_min": [-5.0, -5.0, 0.05], "workspace_max": [5.0, 5.0, 5.0],
             "max_rate": [1.0, 1.0, 1.0, 2.0, 2.0, 2.0], "max_accel": [5.0, 5.0, 5.0, 20.0, 20.0, 20.0]},
-            checks=[box("workspace_min", "workspace_max")])
+            checks=[box("workspace_min", "workspace_max"), choice("clock", ("lockstep", "realtime"))])
         v = self.decl.value
         self.scenario = load_scenario_file(v("scenario_file"))
         self.kin = Kinematics(self.decl.params.robot)
@@ -53,7 +53,9 @@ class ReferenceNode(Node):
         self.external = False
         qos = topics.reliable()
         self.pub = self.create_publisher(TaskReference, topics.REFERENCE.name, qos)
-        self.create_subscription(Measurement, topics.MEASUREMENT.name, self._on_meas, qos)
+        # realtime: compute on the newest measurement only, never work off a backlog (docs/integration.md)
+        latest_only(self.create_subscription(Measurement, topics.MEASUREMENT.name, self._on_meas, qos),
+                    v("clock") == "realtime" and bool(v("skip_backlog")))
         self.create_subscription(TaskReference, topics.REFERENCE_EXTERNAL.name, self._on_external, topics.reliable(10))
         self._msg = TaskReference()
         self._ext = None

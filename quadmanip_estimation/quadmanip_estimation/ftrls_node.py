@@ -27,7 +27,7 @@ from quadmanip_ros import convert, topics
 from quadmanip_ros import diagnostics as diag
 from quadmanip_ros.parameters import DeclaredParams, choice, positive
 from quadmanip_ros.readiness import ReadinessAnnouncer
-from quadmanip_ros.spin import Stopper, run_nodes
+from quadmanip_ros.spin import Stopper, latest_only, run_nodes
 from quadmanip_ros.stamps import stamp_ns
 from quadmanip_ros.supervised import (LOCKSTEP_TIMEOUT, Q_MAX, REALTIME_TIMEOUT, TAU_MAX, LoopStats,
                                       SupervisedInputs, make_guard)
@@ -41,7 +41,7 @@ class FTRLSNode(Node):
         self.decl = DeclaredParams(self, ["robot", "control", "estimation"], runtime=(
             "estimation.forgetting_gain", "estimation.min_forgetting_factor", "lockstep_timeout",
             *TIMEOUTS.values()), extra={
-            "clock": "lockstep", "graph_recorder": False, "lockstep_timeout": LOCKSTEP_TIMEOUT,
+            "clock": "lockstep", "graph_recorder": False, "skip_backlog": True, "lockstep_timeout": LOCKSTEP_TIMEOUT,
             **{k: REALTIME_TIMEOUT for k in TIMEOUTS.values()}},
             checks=[choice("clock", ("lockstep", "realtime")), positive("lockstep_timeout"),
                     *(positive(k) for k in TIMEOUTS.values())])
@@ -56,7 +56,9 @@ class FTRLSNode(Node):
         self.inputs = SupervisedInputs(self, self.clock_mode, guards, float(v("lockstep_timeout")),
                                        {n: float(v(k)) for n, k in TIMEOUTS.items()},
                                        keep_by_tick=("measurement",), on_poll=self._poll)
-        self.create_subscription(Measurement, topics.MEASUREMENT.name, self._on_meas, qos)
+        # realtime: compute on the newest measurement only, never work off a backlog (docs/integration.md)
+        latest_only(self.create_subscription(Measurement, topics.MEASUREMENT.name, self._on_meas, qos),
+                    self.clock_mode == "realtime" and bool(v("skip_backlog")))
         self.create_subscription(DObOutput, topics.DOB_OUTPUT.name, self._on_dob, qos)
         self._m_w, self._m_e = WrenchStamped(), EnvironmentEstimate()
         self._last_out = -1

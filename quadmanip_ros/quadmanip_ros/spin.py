@@ -55,6 +55,18 @@ class Stopper:
             self.future.set_result(reason)
 
 
+LATEST_ONLY_ATTR = "quadmanip_latest_only"
+
+
+def latest_only(sub, on: bool = True):
+    """Mark a subscription *latest only*: the lean loop takes its queue empty and calls the callback
+    with the newest message alone; the older ones are skipped (counted per node as ``skipped`` in
+    ``EXECUTOR_STATS``). For realtime inputs where working off a backlog only adds latency (the
+    controllers' measurement). The other executors deliver every message. Returns ``sub``."""
+    setattr(sub, LATEST_ONLY_ATTR, bool(on))
+    return sub
+
+
 def local_delivery_enabled() -> bool:
     """``QUADMANIP_LOCAL_DELIVERY`` (default 1): the lean loop delivers messages between the nodes of
     one process locally (``quadmanip_ros.localbus``); 0 sends every message through DDS."""
@@ -256,7 +268,8 @@ class LeanLoop:
         stack = ExitStack()
         subs, timers, services, clients, guards, waitables = [], [], [], [], [], []
         for node in self.ex.order:
-            st = self.stats.setdefault(node.get_name(), [0, 0, 0, 0])  # take ns, callback ns, takes, calls
+            # take ns, callback ns, takes, calls, messages skipped by latest-only subscriptions
+            st = self.stats.setdefault(node.get_name(), [0, 0, 0, 0, 0])
             for kind, out, items in (("sub", subs, node.subscriptions), ("timer", timers, node.timers),
                                      ("srv", services, node.services), ("cli", clients, node.clients),
                                      ("gc", guards, node.guards)):
@@ -281,7 +294,7 @@ class LeanLoop:
         subs = [(s, st) for s, st in subs if id(s) not in skip]
         self._subs = {s.handle.pointer: (s, st, s.handle, s.msg_type, s.raw,
                                          s._callback_type is not s.CallbackType.MessageOnly,
-                                         fanout.get(id(s)))
+                                         fanout.get(id(s)), bool(getattr(s, LATEST_ONLY_ATTR, False)))
                       for s, st in subs}
         self._timers = {t.handle.pointer: (t, st) for t, st in timers}
         self._sub_handles = [v[2] for v in self._subs.values()]
@@ -347,9 +360,16 @@ class LeanLoop:
         # one comes as soon as this one is answered) starve the others until their keep-last queues
         # overflowed (tests/test_fuzz_nodes.py lost console references that way)
         for ptr in ready_s:
-            sub, st, h, cls, raw, with_info, fan = self._subs[ptr]
+            sub, st, h, cls, raw, with_info, fan, latest = self._subs[ptr]
             t0 = pc()
             taken = h.take_message(cls, raw)
+            if latest and taken is not None:    # skip the backlog: only the newest message is delivered
+                while True:
+                    newer = h.take_message(cls, raw)
+                    if newer is None:
+                        break
+                    taken = newer
+                    st[4] += 1
             t1 = pc()
             st[0] += t1 - t0
             if taken is None:
@@ -424,5 +444,6 @@ class LeanLoop:
         self._close()
 
     def stats_us(self) -> dict:
-        return {name: {"take_us": st[0] / 1e3, "callback_us": st[1] / 1e3, "takes": st[2], "calls": st[3]}
+        return {name: {"take_us": st[0] / 1e3, "callback_us": st[1] / 1e3, "takes": st[2], "calls": st[3],
+                       "skipped": st[4]}
                 for name, st in self.stats.items()}
