@@ -15,7 +15,7 @@ import yaml
 from geometry_msgs.msg import WrenchStamped
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
-from rclpy.serialization import serialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.rosbag2 import Reader as RosbagsReader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosgraph_msgs.msg import Clock
@@ -62,20 +62,26 @@ def clock(k: int) -> Clock:
     return c
 
 
-def write_bag(path: Path, ticks: int, **kw) -> dict[str, int]:
-    """ticks x (clock, measurement, wrench every 2nd tick) at 1 kHz log time; returns counts."""
+def write_bag(path: Path, ticks: int, written: list | None = None, **kw) -> dict[str, int]:
+    """ticks x (clock, measurement, wrench every 2nd tick) at 1 kHz log time; returns counts.
+    ``written``: if given, gets the (topic, bytes) of the first 10 records, as written."""
     counts = dict.fromkeys(TOPICS, 0)
+
+    def put(topic, data, t, **kw2):
+        if written is not None and len(written) < 10:
+            written.append((topic, data))
+        w.write(topic, data, t, **kw2)
     with BagWriter(path, **kw) as w:
         for name, type_name in TOPICS.items():
             w.add_topic(name, type_name)
         for k in range(ticks):
             t = 1_000_000_000 + k * MS
-            w.write("/clock", serialize_message(clock(k)), t)
-            w.write("/qm/measurement", serialize_message(measurement(k)), t, publish_time_ns=t - 5)
+            put("/clock", serialize_message(clock(k)), t)
+            put("/qm/measurement", serialize_message(measurement(k)), t, publish_time_ns=t - 5)
             counts["/clock"] += 1
             counts["/qm/measurement"] += 1
             if k % 2 == 0:
-                w.write("/qm/wrench", serialize_message(wrench(k)), t)
+                put("/qm/wrench", serialize_message(wrench(k)), t)
                 counts["/qm/wrench"] += 1
     return counts
 
@@ -220,7 +226,8 @@ def test_chunks_are_bounded_in_time_and_size(tmp_path: Path):
 
 def test_bag_reader(tmp_path: Path):
     bag = tmp_path / "run"
-    counts = write_bag(bag, 300)
+    written: list = []
+    counts = write_bag(bag, 300, written)
     with BagReader(bag) as r:
         assert r.types == TOPICS
         assert {n: t.message_count for n, t in r.topics.items()} == counts
@@ -231,7 +238,10 @@ def test_bag_reader(tmp_path: Path):
         assert len(msgs) == r.message_count
         assert [m.topic for m in msgs[:5]] == ["/clock", "/qm/measurement", "/qm/wrench", "/clock",
                                                "/qm/measurement"]
-        assert msgs[1].data == serialize_message(measurement(0))
+        # the very bytes written (not a fresh serialize_message: rclpy leaves CDR padding bytes
+        # uninitialised, so two serialisations of one message may differ there)
+        assert [(m.topic, m.data) for m in msgs[:10]] == written
+        assert deserialize_message(msgs[1].data, Measurement) == measurement(0)
         assert sum(1 for _ in r.messages(["/qm/wrench"])) == counts["/qm/wrench"]
         with pytest.raises(BagError, match="not in bag"):
             list(r.messages(["/nope"]))
