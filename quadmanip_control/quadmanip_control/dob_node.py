@@ -71,7 +71,6 @@ class DObNode(Node):
         self._last_out = -1
         self.stats = LoopStats(self.ctrl.cfg.dt)
         self.counters = {"held_ticks": 0, "position_hold_ticks": 0}
-        self._period = diag.PeriodDeltas()
         self.diag = diag.DiagnosticsTask(self, self._diagnostics)
         rec = 1 if v("graph_recorder") else 0
         self.ready = ReadinessAnnouncer(self, [(self.pub_u, 1 + rec), (self.pub_dob, 1 + rec)])
@@ -139,20 +138,13 @@ class DObNode(Node):
 
     # ------------------------------------------------------------------ diagnostics
     def _diagnostics(self):
-        p = self._period
-        p.begin(time.monotonic())
         st = self.stage
-        vals = {"clock": self.clock_mode, **self.stats.counters(), **self.counters, **self.inputs.counters(),
-                "position_hold": st.holding, "faults": st.faults}
-        vals["rate_hz"] = p.rate("ticks", self.stats.ticks)
+        extra = {"position_hold": st.holding, "faults": st.faults}
         if st.holding:
-            vals["hold_pose"] = [round(float(x), 4) for x in st.zeta_hold]
-        errors, warnings = self.inputs.health({
+            extra["hold_pose"] = [round(float(x), 4) for x in st.zeta_hold]
+        return self.inputs.report(self.clock_mode, self.stats, self.counters, {
             "measurement": (True, "measurement stale: holding the last command"),
-            "accel_cmd": (True, "acceleration command stale: failsafe position hold")},
-            p.delta("rejected", self.inputs.rejected_total()))
-        level, msg = diag.level_of(errors, warnings)
-        return level, msg, vals
+            "accel_cmd": (True, "acceleration command stale: failsafe position hold")}, extra)
 
 
 def main(args=None) -> int:

@@ -75,7 +75,6 @@ class ImpedanceNode(Node):
         self._out = JointAccelCommand()
         self.stats = LoopStats(self.ctrl.cfg.dt)
         self.counters = {"held_ticks": 0, "estimate_stale": 0, "reference_stale": 0}
-        self._period = diag.PeriodDeltas()
         self.diag = diag.DiagnosticsTask(self, self._diagnostics)
         rec = 1 if v("graph_recorder") else 0
         self.ready = ReadinessAnnouncer(self, [(self.pub, 1 + rec)])
@@ -151,17 +150,10 @@ class ImpedanceNode(Node):
 
     # ------------------------------------------------------------------ diagnostics
     def _diagnostics(self):
-        p = self._period
-        p.begin(time.monotonic())
-        vals = {"clock": self.clock_mode, **self.stats.counters(), **self.counters, **self.inputs.counters()}
-        vals["rate_hz"] = p.rate("ticks", self.stats.ticks)
-        errors, warnings = self.inputs.health({
+        return self.inputs.report(self.clock_mode, self.stats, self.counters, {
             "measurement": (True, "measurement stale: holding the last command"),
             "reference": (False, "reference stale: holding the last good pose"),
-            "estimate": (False, "estimate stale: zero contact wrench (degraded)")},
-            p.delta("rejected", self.inputs.rejected_total()))
-        level, msg = diag.level_of(errors, warnings)
-        return level, msg, vals
+            "estimate": (False, "estimate stale: zero contact wrench (degraded)")})
 
 
 def main(args=None) -> int:

@@ -64,7 +64,6 @@ class FTRLSNode(Node):
         self._last_out = -1
         self.stats = LoopStats(self.est.dt)
         self.counters = {"skipped_ticks": 0}
-        self._period = diag.PeriodDeltas()
         self.diag = diag.DiagnosticsTask(self, self._diagnostics)
         rec = 1 if v("graph_recorder") else 0
         self.ready = ReadinessAnnouncer(self, [(self.pub_e, 1 + rec), (self.pub_w, rec)])
@@ -129,21 +128,14 @@ class FTRLSNode(Node):
 
     # ------------------------------------------------------------------ diagnostics
     def _diagnostics(self):
-        p = self._period
-        p.begin(time.monotonic())
         e = self.est
-        vals = {"clock": self.clock_mode, **self.stats.counters(), **self.counters, **self.inputs.counters(),
-                "residual_norm": float(e.residual_norm), "forgetting_factor": float(e.forgetting_factor),
-                "skipped_updates": int(e.skipped)}
+        extra = {"residual_norm": float(e.residual_norm), "forgetting_factor": float(e.forgetting_factor),
+                 "skipped_updates": int(e.skipped)}
         if e.n_h > e.regressor.n_h:   # estimation.input_effectiveness: c, the share of B u that does not act
-            vals["input_loss"] = float(e.h[-1])
-        vals["rate_hz"] = p.rate("ticks", self.stats.ticks)
-        errors, warnings = self.inputs.health({
+            extra["input_loss"] = float(e.h[-1])
+        return self.inputs.report(self.clock_mode, self.stats, self.counters, {
             "measurement": (False, "measurement stale: no estimate published"),
-            "dob_output": (False, "DOb output stale: no estimate published")},
-            p.delta("rejected", self.inputs.rejected_total()))
-        level, msg = diag.level_of(errors, warnings)
-        return level, msg, vals
+            "dob_output": (False, "DOb output stale: no estimate published")}, extra)
 
 
 def main(args=None) -> int:

@@ -15,6 +15,7 @@ from typing import Callable, Mapping, Sequence
 
 from quadmanip_model.supervision import (MAX_TICK_STEP, REASONS, RESYNC_AFTER, InputGuard, LatchedJoin,
                                          LatestInputs)
+from quadmanip_ros.diagnostics import PeriodDeltas, level_of
 
 # Documented absolute bounds of the inputs (docs/interfaces.md, "Input hygiene"): far beyond anything
 # physical, so that only garbage is refused (NaN/Inf are refused by the finiteness check).
@@ -63,6 +64,7 @@ class SupervisedInputs:
             self.join = None
             self.latest = LatestInputs(names, realtime_timeouts, keep_by_tick)
         self._on_poll = on_poll
+        self._period = PeriodDeltas()
         self._log = node.get_logger()
         self.timer = node.create_timer(self.poll_period, self._poll)
         if self.lockstep:
@@ -108,6 +110,18 @@ class SupervisedInputs:
         if rejected_in_period:
             warnings.append(f"{int(rejected_in_period)} input(s) rejected in the last period")
         return errors, warnings
+
+    def report(self, clock_mode: str, stats: "LoopStats", counters: Mapping, stale: Mapping[str, tuple[bool, str]],
+               extra: Mapping | None = None) -> tuple[int, str, dict]:
+        """The node's 1 Hz diagnostics (``DiagnosticsTask`` provider): (level, message, values) with the
+        clock, the loop counters, the node's ``counters``, every guard's and watchdog's counters,
+        ``extra`` and the tick rate over the last period; the level from ``health(stale, ...)``."""
+        p = self._period
+        p.begin(time.monotonic())
+        vals = {"clock": clock_mode, **stats.counters(), **counters, **self.counters(), **(extra or {})}
+        vals["rate_hz"] = p.rate("ticks", stats.ticks)
+        errors, warnings = self.health(stale, p.delta("rejected", self.rejected_total()))
+        return (*level_of(errors, warnings), vals)
 
     def set_timeouts(self, lockstep_timeout: float, realtime_timeouts: Mapping[str, float]) -> None:
         if self.lockstep:
