@@ -41,15 +41,30 @@ import numpy as np
 from rclpy.qos import DurabilityPolicy
 
 _PLANS: dict = {}
+_ARRAY, _MESSAGE, _LIST, _PYARRAY, _PLAIN = range(5)
 
 
-def _plan(cls):
+def _kind(v) -> int:
+    t = type(v)
+    if t is np.ndarray:
+        return _ARRAY
+    if hasattr(t, "_fields_and_field_types"):
+        return _MESSAGE
+    if t is list:
+        return _LIST
+    if t is array.array:
+        return _PYARRAY
+    return _PLAIN
+
+
+def _plan(msg) -> tuple:
+    """(slot, kind of its value) for the class of ``msg``, found once per class (a generated class
+    stores each field as one type: numpy arrays for fixed arrays, array.array or list for sequences)."""
+    cls = type(msg)
     plan = _PLANS.get(cls)
     if plan is None:
-        plan = []
-        for slot in cls.__slots__:
-            plan.append(slot)
-        _PLANS[cls] = plan = tuple(plan)
+        plan = _PLANS[cls] = tuple((slot, _kind(getattr(msg, slot)), type(getattr(msg, slot)))
+                                   for slot in cls.__slots__)
     return plan
 
 
@@ -59,17 +74,18 @@ def clone(msg):
     and setters (the slots are copied as they are: ``msg`` already passed its setters)."""
     cls = type(msg)
     new = cls.__new__(cls)
-    for slot in _plan(cls):
+    for slot, kind, planned in _plan(msg):
         v = getattr(msg, slot)
-        t = type(v)
-        if t is np.ndarray:
+        if type(v) is not planned:                  # not the planned type: decide for this value
+            kind = _kind(v)
+        if kind == _ARRAY:
             v = v.copy()
-        elif t is list:
-            v = [clone(x) if hasattr(type(x), "_fields_and_field_types") else x for x in v]
-        elif t is array.array:
-            v = array.array(v.typecode, v)
-        elif hasattr(t, "_fields_and_field_types"):
+        elif kind == _MESSAGE:
             v = clone(v)
+        elif kind == _LIST:
+            v = [clone(x) if hasattr(type(x), "_fields_and_field_types") else x for x in v]
+        elif kind == _PYARRAY:
+            v = array.array(v.typecode, v)
         setattr(new, slot, v)
     return new
 
