@@ -96,11 +96,13 @@ def test_bag_hops_from_stamps_and_source_timestamps(tmp_path):
 def test_realtime_stats_counters():
     from quadmanip_sim.plant_node import RealtimeStats
 
-    rt = RealtimeStats(10)
+    now = [0]                  # an injected clock: the latencies are exactly what the test says
+    rt = RealtimeStats(10, clock=lambda: now[0])
     for k in range(10):
+        now[0] = k * 1_000_000
         rt.published(k)
         if k != 3:
-            rt._pub_ns[k & (rt.RING - 1)] -= 250_000 + 1000 * k   # published 250 + k µs ago
+            now[0] += 250_000 + 1000 * k                             # answered 250 + k µs later
             rt.command(k)
     rt.command(42)                                               # answers nothing published
     s = rt.summary(10)

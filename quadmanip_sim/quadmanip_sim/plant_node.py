@@ -65,7 +65,8 @@ class RealtimeStats:
     BINS = 50_000
     RING = 4096
 
-    def __init__(self, n_ticks: int):
+    def __init__(self, n_ticks: int, clock=time.perf_counter_ns):
+        self._clock = clock            # int ns, monotonic (injectable for tests)
         self.n_ticks = n_ticks
         self.missed = 0
         self.checked = 0
@@ -78,18 +79,18 @@ class RealtimeStats:
         self.max_latency_ns = self.max_period_ns = self.max_compute_ns = 0
         self.unmatched = 0
         self._last_ns = 0
-        self._first_ns = time.perf_counter_ns()
+        self._first_ns = clock()
 
     def restart(self) -> None:
-        self._first_ns = time.perf_counter_ns()
+        self._first_ns = self._clock()
 
     def published(self, k: int) -> None:
         i = k & (self.RING - 1)
         self._pub_tick[i] = k
-        self._pub_ns[i] = time.perf_counter_ns()
+        self._pub_ns[i] = self._clock()
 
     def command(self, k: int) -> None:
-        now = time.perf_counter_ns()
+        now = self._clock()
         i = k & (self.RING - 1)
         if self._pub_tick[i] != k:
             self.unmatched += 1
@@ -124,7 +125,7 @@ class RealtimeStats:
         return {"n": n, **q, "max": max_ns / 1000.0, "mean": float((h * mids).sum() / n)}
 
     def summary(self, ticks: int) -> dict:
-        wall = (time.perf_counter_ns() - self._first_ns) / 1e9
+        wall = (self._clock() - self._first_ns) / 1e9
         return {"ticks": ticks, "checked": self.checked, "missed": self.missed,
                 "missed_fraction": self.missed / max(self.checked, 1),
                 "commands_matched": self.commands, "commands_unmatched": self.unmatched,
