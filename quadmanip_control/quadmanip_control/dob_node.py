@@ -103,11 +103,8 @@ class DObNode(Node):
             self._compute(k, got["measurement"], got["accel_cmd"])
 
     def _poll(self, now: float) -> None:
-        if self.inputs.lockstep:
+        if self.inputs.lockstep:                # realtime: the watchdogs are refreshed by SupervisedInputs
             self._drain(now)
-        else:
-            for n in TIMEOUTS:
-                self.inputs.latest.stale(n, now)
         new = self.decl.take_pending()
         if new is not None:                     # between cycles
             v = self.decl.value

@@ -107,11 +107,8 @@ class ImpedanceNode(Node):
             self._compute(k, got["measurement"], got["reference"], got["estimate"], "estimate" in stale)
 
     def _poll(self, now: float) -> None:
-        if self.inputs.lockstep:
+        if self.inputs.lockstep:                     # realtime: the watchdogs are refreshed by SupervisedInputs
             self._drain(now)
-        else:                                        # realtime: refresh the watchdogs for diagnostics
-            for n in TIMEOUTS:
-                self.inputs.latest.stale(n, now)
         self._apply_pending(self.decl.take_pending())
 
     # ------------------------------------------------------------------ one tick

@@ -93,11 +93,8 @@ class FTRLSNode(Node):
             self._compute(k, got["measurement"], got["dob_output"])
 
     def _poll(self, now: float) -> None:
-        if self.inputs.lockstep:
+        if self.inputs.lockstep:                # realtime: the watchdogs are refreshed by SupervisedInputs
             self._drain(now)
-        else:
-            for n in TIMEOUTS:
-                self.inputs.latest.stale(n, now)
         self._apply_pending(self.decl.take_pending())
 
     # ------------------------------------------------------------------ one tick

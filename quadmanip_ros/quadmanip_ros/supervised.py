@@ -135,8 +135,12 @@ class SupervisedInputs:
         return (self.join or self.latest).tripped(name)
 
     def _poll(self) -> None:
+        now = time.monotonic()
+        if not self.lockstep:           # realtime: refresh every watchdog, so diagnostics see a dead input
+            for n in self.latest.names:
+                self.latest.stale(n, now)
         if self._on_poll is not None:
-            self._on_poll(time.monotonic())
+            self._on_poll(now)
 
     def rejected_total(self) -> int:
         return sum(g.rejected_total for g in self.guards.values())
