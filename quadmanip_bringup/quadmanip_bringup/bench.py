@@ -409,7 +409,7 @@ def ros_run(scenario, deploy: str, workdir: pathlib.Path, record: bool = True, v
             clock: str = "lockstep", sample_s: float = 0.5, hops: bool = True,
             rss_warmup_s: float = 0.0, recorder_nice: int | None = None) -> dict[str, Any]:
     """One ROS-graph run (``runner.run_ros``) with the environment of ``variant`` for every process."""
-    from .runner import RunError, run_ros
+    from .runner import PlantFault, RunError, run_ros
 
     env = VARIANTS[variant]
     out = workdir / f"ros-{clock}-{deploy}-{variant}-{'rec' if record else 'norec'}"
@@ -424,9 +424,13 @@ def ros_run(scenario, deploy: str, workdir: pathlib.Path, record: bool = True, v
         from .runner import default_recorder_nice
         base["recorder_nice"] = default_recorder_nice(clock)
     sampler = ProcSampler(sample_s)
+    plant_fault = None
     try:
         with sampler:
-            res = run_ros(scenario, out, deploy=deploy, record=record, clock=clock, recorder_nice=recorder_nice)
+            try:
+                res = run_ros(scenario, out, deploy=deploy, record=record, clock=clock, recorder_nice=recorder_nice)
+            except PlantFault as exc:   # a failed flight with a complete bag: still measured (memory, loss)
+                res, plant_fault = exc.result, str(exc).split("; bag kept in")[0]
     except (RunError, OSError, ValueError) as exc:
         msg = str(exc).strip().splitlines()
         failed = {**base, "available": False, "error": (msg[0] if msg else type(exc).__name__)[:300],
@@ -447,7 +451,7 @@ def ros_run(scenario, deploy: str, workdir: pathlib.Path, record: bool = True, v
     logs = out / "logs"
     t_start, t_end = _plant_loop_window(logs)
     loop = t_end - t_start if t_start is not None and t_end is not None else None
-    d = {**base, "available": True, "sim_s": scenario.duration, "wall_s": res["wall_s"],
+    d = {**base, "available": True, "plant_fault": plant_fault, "sim_s": scenario.duration, "wall_s": res["wall_s"],
          "real_time_factor": scenario.duration / res["wall_s"], "loop_wall_s": loop,
          "loop_real_time_factor": (scenario.duration / loop) if loop else None,
          "processes": sampler.summary(t_start, t_end, rss_warmup_s)}
@@ -577,7 +581,7 @@ def targets(r: dict[str, Any]) -> dict[str, Any]:
         lat = rt.get("latency_us") or {}
         lost = run.get("recorder_lost_total")
         e = {"missed_fraction": rt.get("missed_fraction"), "latency_p99_us": lat.get("p99"), "lost": lost}
-        e["reached"] = bool(run.get("available") and rt and rt["missed_fraction"] <= RT_TARGETS["missed_fraction"]
+        e["reached"] = bool(run.get("available") and not run.get("plant_fault") and rt and rt["missed_fraction"] <= RT_TARGETS["missed_fraction"]
                             and lat.get("p99") is not None and lat["p99"] <= RT_TARGETS["latency_p99_us"]
                             and lost == 0)
         t.setdefault("realtime", {"target": RT_TARGETS, "measured": {}})["measured"][variant] = e
@@ -588,6 +592,8 @@ def targets(r: dict[str, Any]) -> dict[str, Any]:
                      "measured": {"rss_growth_pct_max": growth, "lost": s.get("recorder_lost_total")}}
         t["soak"]["reached"] = bool(s.get("available") and growth is not None and growth <= SOAK_TARGET_GROWTH_PCT
                                     and s.get("recorder_lost_total") == 0)
+        # memory and loss are the soak's targets; a tripped failsafe is the realtime loop's (issue 9)
+        t["soak"]["plant_fault"] = s.get("plant_fault")
     return t
 
 
@@ -618,6 +624,8 @@ def _realtime_md(r: dict[str, Any], key: str, label: str) -> list[str]:
                 continue
             if not run.get("available"):   # the counters up to the fault
                 rt = {**rt, "ticks": f"{rt.get('ticks')} (failed: {run.get('error', '')[:60]})"}
+            elif run.get("plant_fault"):   # flew to the end, the bag complete, but the failsafe tripped
+                rt = {**rt, "ticks": f"{rt.get('ticks')} (failed: {run['plant_fault'][:60]})"}
             lat, per, pc = rt.get("latency_us", {}), rt.get("period_us", {}), rt.get("plant_compute_us", {})
             lines.append(f"| `{v}` | {rt.get('ticks')} | {100 * rt.get('missed_fraction', float('nan')):.2f} % | "
                          f"{_f(lat.get('p50'), '{:.0f}')} | {_f(lat.get('p99'), '{:.0f}')} | "
@@ -721,6 +729,8 @@ def markdown(r: dict[str, Any]) -> str:
             lines.append(f"failed: {sk.get('error')}")
         else:
             rt = sk.get("realtime") or {}
+            if sk.get("plant_fault"):
+                lines += [f"The flight failed, the bag is complete: {sk['plant_fault']}.", ""]
             if rt:
                 lines += [f"Missed {100 * rt.get('missed_fraction', float('nan')):.2f} %, latency p99 "
                           f"{_f(rt.get('latency_us', {}).get('p99'), '{:.0f}')} µs."]

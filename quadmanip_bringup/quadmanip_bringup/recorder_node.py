@@ -21,6 +21,15 @@ Run: ``python -m quadmanip_bringup.recorder_node --ros-args -p output:=DIR -p to
   repair), writes it, closes the bag (metadata.yaml) and prints one line
   ``RECORDER_SUMMARY {"bag": ..., "received": {...}, "written": {...}}`` for the runner to compare
   with what was published. Exit status 0; 2 for an invalid parameter; 1 if writing failed.
+- Memory: every ``heap_trim_period`` seconds (default 1; 0 = never) the timer asks glibc
+  (``malloc_trim``) to give the free pages of its heap back to the OS. When the recorder lags (in
+  realtime it runs at nice 10 behind the control loop), its list of pending messages and the DDS
+  reader histories grow with the lag; glibc keeps the freed heap, so without the trim the resident
+  size records the worst lag so far and creeps over a long run (docs/performance.md, "Soak").
+- Memory probe (diagnosis of the soak, issue 10): ``QUADMANIP_TRACEMALLOC=S`` starts ``tracemalloc``,
+  takes a snapshot S seconds after the recorder is ready and one at the end, and prints
+  ``RECORDER_TRACEMALLOC {...}`` with the traced totals and the 15 allocation sites that grew most
+  between the two (Python allocations only: native growth is RSS minus these).
 """
 from __future__ import annotations
 
@@ -34,6 +43,7 @@ from pathlib import Path
 from typing import Any
 
 import rclpy
+from rclpy.clock import Clock
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import Executor, SingleThreadedExecutor
@@ -111,6 +121,7 @@ class Recorder(Node):
         self.declare_parameter("summary_path", "", ro)
         self.declare_parameter("take_batch", 64, ro)
         self.declare_parameter("expect_count", 0, ro)
+        self.declare_parameter("heap_trim_period", 1.0, ro)
 
         try:
             specs = list(self.get_parameter("topics").value)
@@ -122,6 +133,8 @@ class Recorder(Node):
         self.discover_period = self._float("discover_period", 0.01, 60.0)
         self.take_batch = self._int("take_batch", 1, 100_000)
         self.expect_count = self._int("expect_count", 0, 1 << 62)
+        trim_period = self._float("heap_trim_period", 0.0, 3600.0)
+        self._trim = HeapTrim(trim_period) if trim_period > 0 else None
         compression = self.get_parameter("compression").value
         if compression not in ("zstd", "none"):
             raise RecorderConfigError(f"parameter 'compression' = {compression!r}: allowed 'zstd' or 'none'")
@@ -261,6 +274,8 @@ class Recorder(Node):
         try:
             self.write_pending()
             self.writer.flush_due()
+            if self._trim is not None:
+                self._trim.maybe()
         except BagError as exc:
             self.failed = str(exc)
             self.get_logger().error(f"writing the bag failed: {exc}")
@@ -290,6 +305,8 @@ class Recorder(Node):
         self.writer.close()
         summary = {"bag": str(self.writer.directory), "received": self.counts(),
                    "written": self.writer.counts(), "failed": self.failed}
+        if self._trim is not None:
+            summary["heap_trim"] = {"calls": self._trim.calls, "seconds": round(self._trim.seconds, 6)}
         if self.summary_path:
             Path(self.summary_path).write_text(json.dumps(summary, indent=1) + "\n", encoding="utf-8")
         return summary
@@ -369,6 +386,89 @@ def spin_until_stopped(executor: Executor, recorder: Recorder, stop: dict, perio
                     executor.spin_once(timeout_sec=0)
 
 
+class HeapTrim:
+    """``malloc_trim(0)`` at most every ``period_s`` seconds (glibc; a no-op elsewhere). ``calls`` and
+    ``seconds`` count what it cost."""
+
+    def __init__(self, period_s: float):
+        import ctypes
+        import ctypes.util
+        self.period_s = period_s
+        self.calls = 0
+        self.seconds = 0.0
+        self._next = time.monotonic() + period_s
+        try:
+            self._fn = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
+            self._fn.argtypes = [ctypes.c_size_t]
+        except (OSError, AttributeError):
+            self._fn = None
+
+    @property
+    def available(self) -> bool:
+        return self._fn is not None
+
+    def maybe(self) -> bool:
+        now = time.monotonic()
+        if self._fn is None or now < self._next:
+            return False
+        self._fn(0)
+        done = time.monotonic()
+        self.calls += 1
+        self.seconds += done - now
+        self._next = done + self.period_s
+        return True
+
+
+class MemoryProbe:
+    """tracemalloc snapshots for the memory probe: one ``after_s`` seconds in, one at the end."""
+
+    def __init__(self, after_s: float):
+        import tracemalloc
+        self.after_s = after_s
+        self._tm = tracemalloc
+        self._first: Any = None
+        self._first_rss = 0
+        tracemalloc.start(4)
+
+    @classmethod
+    def from_env(cls) -> "MemoryProbe | None":
+        import os
+        raw = os.environ.get("QUADMANIP_TRACEMALLOC", "")
+        if not raw:
+            return None
+        try:
+            after = float(raw)
+        except ValueError:
+            raise SystemExit(f"QUADMANIP_TRACEMALLOC = {raw!r}: a number of seconds is required") from None
+        return cls(after)
+
+    @staticmethod
+    def _rss_kb() -> int:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+        return 0
+
+    def first(self) -> None:
+        if self._first is None:
+            self._first = self._tm.take_snapshot()
+            self._first_rss = self._rss_kb()
+
+    def report(self) -> dict[str, Any]:
+        end = self._tm.take_snapshot()
+        out: dict[str, Any] = {"traced_kb_end": self._tm.get_traced_memory()[0] // 1024,
+                               "rss_kb_end": self._rss_kb()}
+        if self._first is None:
+            out["error"] = "the run ended before the first snapshot"
+            return out
+        stats = end.compare_to(self._first, "traceback")
+        out["rss_kb_first"] = self._first_rss
+        out["traced_kb_first"] = sum(s.size for s in self._first.statistics("filename")) // 1024
+        out["top"] = [{"kb": s.size_diff / 1024, "count": s.count_diff,
+                       "where": [f"{f.filename}:{f.lineno}" for f in s.traceback]} for s in stats[:15]]
+        return out
+
+
 def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv if argv is None else argv)
     # rclpy's own handlers would shut the context down before the last messages are taken; ours only
@@ -389,6 +489,9 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         executor = SingleThreadedExecutor()
         executor.add_node(recorder)
+        probe = MemoryProbe.from_env()
+        if probe is not None:
+            recorder.create_timer(probe.after_s, probe.first, clock=Clock())
         print("RECORDER_READY " + json.dumps({"bag": str(recorder.writer.directory),
                                               "topics": sorted(recorder.received)}), flush=True)
         try:
@@ -402,6 +505,8 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             summary = recorder.close()
             print("RECORDER_SUMMARY " + json.dumps(summary), flush=True)
+            if probe is not None:
+                print("RECORDER_TRACEMALLOC " + json.dumps(probe.report()), flush=True)
             executor.remove_node(recorder)
             recorder.destroy_node()
         return 1 if summary["failed"] else 0

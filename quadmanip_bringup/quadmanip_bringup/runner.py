@@ -37,6 +37,15 @@ class RunError(RuntimeError):
     pass
 
 
+class PlantFault(RunError):
+    """The scenario ran to its end and the bag is complete, but the plant reported a fault (its command
+    failsafe tripped): a failed flight. ``result`` is what :func:`run_ros` would have returned."""
+
+    def __init__(self, message: str, result: dict):
+        super().__init__(message)
+        self.result = result
+
+
 @dataclass
 class Proc:
     name: str
@@ -73,6 +82,10 @@ def _start(name: str, cmd: list[str], env: dict, logdir: pathlib.Path, nice: int
            cpus: set | None = None) -> Proc:
     log = logdir / f"{name}.log"
     f = open(log, "w")
+    wrap = os.environ.get(f"QUADMANIP_WRAP_{name.upper()}", "") if name.isidentifier() else ""
+    if wrap:   # diagnosis only (docs/performance.md): e.g. QUADMANIP_WRAP_RECORDER="heaptrack -o /tmp/ht"
+        import shlex
+        cmd = [*shlex.split(wrap), *cmd]
 
     def pre():
         if nice:
@@ -244,11 +257,13 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
             if p.name != "recorder":
                 _stop(p)
         # the plant ran to the end but under its command failsafe: the bag is complete, the run failed
+        result = {"wall_s": wall, "recorder": summary, "domain_id": lease.domain_id, "bag": str(out),
+                  "killed": killed}
         faults = [ln for ln in plant_proc.log.read_text(errors="replace").splitlines() if ln.startswith("PLANT_FAULT ")]
         if faults:
-            raise RunError(f"the plant reported a fault: {faults[-1][len('PLANT_FAULT '):]}; bag kept in {out}")
-        return {"wall_s": wall, "recorder": summary, "domain_id": lease.domain_id, "bag": str(out),
-                "killed": killed}
+            raise PlantFault(f"the plant reported a fault: {faults[-1][len('PLANT_FAULT '):]}; bag kept in {out}",
+                             result)
+        return result
     finally:
         for p in procs:
             if p.name == "recorder" and p.popen.poll() is None:

@@ -109,3 +109,22 @@ def test_realtime_stats_counters():
     assert s["commands_matched"] == 9 and s["commands_unmatched"] == 1
     lat = s["latency_us"]
     assert lat["n"] == 9 and 250 <= lat["p50"] <= 260 and 259 <= lat["max"] < 300
+
+
+def test_targets_of_a_run_that_flew_under_a_tripped_failsafe():
+    """A realtime run whose plant reported a fault (the bag complete) is measured, but it never counts
+    as reaching the realtime target, however good its figures; the soak's own targets (memory, loss)
+    are judged on their figures and the fault is carried beside them."""
+    good_rt = {"missed_fraction": 0.0, "latency_us": {"p99": 100.0}}
+    procs = {"recorder": {"rss_growth_pct": 1.0}, "plant": {"rss_growth_pct": 0.5}}
+    run = {"available": True, "plant_fault": None, "realtime": good_rt, "recorder_lost_total": 0,
+           "processes": procs}
+    faulted = {**run, "plant_fault": "command failsafe tripped 2 time(s)"}
+    t = bench.targets({"realtime": {"a": run, "b": faulted}, "soak": faulted})
+    assert t["realtime"]["measured"]["a"]["reached"] is True
+    assert t["realtime"]["measured"]["b"]["reached"] is False
+    assert t["soak"]["reached"] is True and t["soak"]["plant_fault"] == faulted["plant_fault"]
+    grown = {**faulted, "processes": {**procs, "recorder": {"rss_growth_pct": 5.1}}}
+    assert bench.targets({"soak": grown})["soak"]["reached"] is False
+    lossy = {**faulted, "recorder_lost_total": 1}
+    assert bench.targets({"soak": lossy})["soak"]["reached"] is False
