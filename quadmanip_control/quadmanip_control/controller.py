@@ -180,6 +180,33 @@ def _sanitize_q(q_meas: np.ndarray, q_last: np.ndarray, dq_hat: np.ndarray, dt: 
     return True
 
 
+#: the longest gap filled tick by tick (ticks). Of a longer one only the last MAX_CATCH_UP ticks are
+#: filled, and the first of them still spans the rest of the gap (a velocity over-estimate, as with
+#: no catch-up); the failsafes act long before (the measurement timeouts are 20 ms).
+MAX_CATCH_UP = 200
+
+
+def _advance_over_gap(q_last: np.ndarray, q_meas: np.ndarray, gap: int, tick) -> int:
+    """Call ``tick(q_i)`` for the gap - 1 uncomputed ticks i = 1 .. gap-1 between the last computed
+    sample ``q_last`` (tick 0) and ``q_meas`` (tick gap), q_i linear between them; leaves ``q_last``
+    at the last q_i. Nothing for gap <= 1 or a non-finite ``q_meas``. Returns the ticks advanced."""
+    gap = int(gap)
+    if gap <= 1:
+        return 0
+    q1 = np.asarray(q_meas, dtype=float)
+    if q1.shape != q_last.shape or not np.isfinite(q1).all():
+        return 0
+    q0 = q_last.copy()
+    dq = q1 - q0
+    first = max(1, gap - MAX_CATCH_UP)
+    qi = q0
+    for i in range(first, gap):
+        qi = q0 + dq * (i / gap)
+        tick(qi)
+    q_last[:] = qi
+    return gap - first
+
+
 class ImpedanceStage:
     """eq:xe_des + eq:qdd_des: ``step(q_meas, ref, F_e_hat, ddsigma=None) -> ddzeta_des`` (6,).
 
@@ -264,6 +291,20 @@ class ImpedanceStage:
     def _fault(self, why: str) -> None:
         self.faults += 1
         self.last_fault = why
+
+    def catch_up(self, q_meas: np.ndarray, gap: int) -> int:
+        """The ``gap - 1`` ticks before this one were not computed (realtime: backlog skipped or
+        measurements late). Advance the velocity filters (and the sigma smoother) over them with q
+        linear from the last computed sample to ``q_meas``, as they would have run had they seen
+        every tick; call before ``step(q_meas, ...)``. Without it one step over a gap of n ticks
+        differences n ticks of motion in one dt: n times the velocity. Returns the ticks advanced."""
+        return _advance_over_gap(self.q_last, q_meas, gap, self._catch_up_tick) if self._primed else 0
+
+    def _catch_up_tick(self, qi: np.ndarray) -> None:
+        self.vf.step(qi)
+        self.vf_quad.step(qi)
+        if self.cfg.sigma_mode == 'smoothed':
+            self.smoother.step(qi[4:6].tolist())
 
     def step(self, q_meas: Optional[np.ndarray], ref: Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]],
              F_e_hat: Optional[np.ndarray] = None, ddsigma: Optional[np.ndarray] = None,
@@ -472,6 +513,26 @@ class DObStage:
     def _fault(self, why: str) -> None:
         self.faults += 1
         self.last_fault = why
+
+    def catch_up(self, q_meas: np.ndarray, gap: int) -> int:
+        """The ``gap - 1`` ticks before this one were not computed (realtime). Over them the
+        actuators held the last command, so each DOb observes q linear from the last computed sample
+        to ``q_meas`` and is told the held generalized force (exactly its input w had it run), and
+        the sigma reference filter sees the held sigma_r. Call before ``step(q_meas, ...)``.
+        Returns the ticks advanced."""
+        if not self._primed:
+            return 0
+        self._held = (self.zeta_dob.tau.copy(), self.sigma_dob.tau.copy(), self.sigma_ref.sigma_r.copy())
+        return _advance_over_gap(self.q_last, q_meas, gap, self._catch_up_tick)
+
+    def _catch_up_tick(self, qi: np.ndarray) -> None:
+        tz, ts, sig_r = self._held
+        zd, sd = self.zeta_dob, self.sigma_dob
+        zd.observe(qi[ZETA_IDX])
+        zd.override_command(tz)
+        sd.observe(qi[SIGMA_IDX])
+        sd.override_command(ts)
+        self.ref_filter.step(sig_r)
 
     def _position_hold(self, zeta: np.ndarray, dzeta: np.ndarray) -> np.ndarray:
         """ddzeta_des of the failsafe position hold (PD toward the pose latched at the trip)."""

@@ -253,6 +253,35 @@ class ContactEstimator:
         return self.ftrls.skipped
 
     # ---------------------------------------------------------------- the tick
+    def catch_up(self, q_meas: np.ndarray, gap: int, max_ticks: int = 200) -> int:
+        """The ``gap - 1`` ticks before this one were not computed (realtime: no DOb output came for
+        them). Advance the state-variable filters over them as if they had run: q and chi_e linear
+        from the last computed sample to ``q_meas``, the regression target held (the actuators held
+        the last command); no FTRLS update (no data). Without it the filters' time base slips by a
+        tick per missed tick. At most the last ``max_ticks`` ticks of a gap are filled. Call before
+        ``step(q_meas, ...)``; returns the ticks advanced."""
+        gap = int(gap)
+        q1 = np.asarray(q_meas, dtype=float)
+        if gap <= 1 or not self._chi_init or q1.shape != (NQ,) or not np.isfinite(q1).all():
+            return 0
+        u = self._u
+        q0 = u[0:8].copy()
+        c0 = self._chi_m.copy()
+        c1 = np.array(self.kinematics.end_effector(q1), dtype=float)
+        c1[3:6] = c0[3:6] + np.mod(c1[3:6] - c0[3:6] + math.pi, 2.0 * math.pi) - math.pi
+        first = max(1, gap - int(max_ticks))
+        for i in range(first, gap):
+            f = i / gap
+            u[0:8] = q0 + (q1 - q0) * f
+            u[16:22] = c0 + (c1 - c0) * f
+            u[22:28] = u[16:22]
+            self._svf.step(u)
+            if self._naive is not None:
+                self._naive.step(u[0:8])
+        self._chi_m[:] = u[16:22]
+        self.ticks += gap - first
+        return gap - first
+
     def step(self, q_meas: np.ndarray, tau: np.ndarray, tau_dis_hat: Optional[np.ndarray] = None) -> np.ndarray:
         """One tick: q_meas (8) [m, rad], tau (8) applied generalized force B u [N, N m],
         tau_dis_hat (8) the DOb's disturbance estimate (needed for target "dob" only).

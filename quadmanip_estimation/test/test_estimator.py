@@ -268,3 +268,30 @@ def test_block_forgetting_against_the_single_rate_on_an_actuator_loss(model, con
     assert c_b[w].max() < c_u[w].max()
     assert abs(c_b[-1] - 0.1) > abs(c_u[-1] - 0.1)
     assert E_b[late, 2].max() > E_u[late, 2].max()
+
+
+def test_catch_up_keeps_the_filters_time_base(model):
+    """Realtime: an estimator that computes every third tick and catches up over the two it missed
+    has the state-variable filter outputs of one that computed every tick (a ramp in x, the target
+    constant: the interpolation is then exact); one that does not catch up sees the ramp three
+    times too fast."""
+    p = Params.load()
+    every, gapped, plain = ContactEstimator(p), ContactEstimator(p), ContactEstimator(p)
+    dt = every.dt
+    q0 = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, -1.0, 1.7])
+    v = np.array([0.05, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    tau = np.array([0.0, 0.0, 12.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    gap = 3
+    for k in range(0, 601):
+        q = q0 + v * (k * dt)
+        every.step(q, tau, tau)
+        if k % gap == 0:
+            if k:
+                assert gapped.catch_up(q, gap) == gap - 1
+            gapped.step(q, tau, tau)
+            plain.step(q, tau, tau)
+    assert gapped.ticks == every.ticks
+    np.testing.assert_allclose(gapped.chi_hat, every.chi_hat, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(gapped.dchi_hat, every.dchi_hat, rtol=1e-6, atol=1e-9)
+    assert plain.dchi_hat[0] > 0.8 * gap * every.dchi_hat[0]
+    assert gapped.catch_up(q0 * np.nan, 5) == 0
