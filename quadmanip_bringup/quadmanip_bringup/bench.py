@@ -439,7 +439,12 @@ def ros_run(scenario, deploy: str, workdir: pathlib.Path, record: bool = True, v
         if rt:   # a realtime run that faulted: its counters up to the fault
             failed["realtime"] = rt[-1]
         t_start, t_end = _plant_loop_window(out / "logs") if (out / "logs").is_dir() else (None, None)
-        failed["processes"] = sampler.summary(t_start, t_end)
+        failed["processes"] = sampler.summary(t_start, t_end, rss_warmup_s)
+        if record and (out / "metadata.yaml").is_file() and (out / "logs").is_dir():
+            # the runner finalised the bag up to the failure (e.g. the plant's state diverged):
+            # what was published up to then against what the bag holds
+            failed["published"] = _published(out / "logs")
+            _loss_and_hops(failed, out, scenario, clock, hops=False)
         shutil.rmtree(out, ignore_errors=True)
         return failed
     finally:
@@ -455,11 +460,7 @@ def ros_run(scenario, deploy: str, workdir: pathlib.Path, record: bool = True, v
          "real_time_factor": scenario.duration / res["wall_s"], "loop_wall_s": loop,
          "loop_real_time_factor": (scenario.duration / loop) if loop else None,
          "processes": sampler.summary(t_start, t_end, rss_warmup_s)}
-    published: dict[str, int] = {}
-    for _, counts in _log_lines(logs, "PUBLISHED"):
-        for t, n in counts.items():
-            published[t] = published.get(t, 0) + int(n)
-    d["published"] = published
+    published = d["published"] = _published(logs)
     stats = {}
     for _, st in _log_lines(logs, "EXECUTOR_STATS"):
         stats.update(st)
@@ -480,21 +481,39 @@ def ros_run(scenario, deploy: str, workdir: pathlib.Path, record: bool = True, v
         d["recorder_missing"] = {t: ticks - n for t, n in received.items() if t != "/diagnostics" and n < ticks}
         d["published_minus_written"] = {t: published.get(t, 0) - int(written.get(t, 0)) for t in written
                                         if t != "/diagnostics"}
-        try:
-            h = bag_hops(out, int(round(1e9 / scenario.params.sensors.rate)), clock == "realtime", ticks)
-        except Exception as exc:  # a bench figure, never a failure of the run
-            d["hops_error"] = f"{type(exc).__name__}: {exc}"
-        else:
-            # lost = messages of the run's ticks that were published but are not in the bag (a node
-            # may publish after the scenario's end, e.g. a watchdog's failsafe output: not a loss)
-            inbag = h.pop("ticks_in_bag")
-            d["recorder_lost"] = {t: min(published.get(t, 0), ticks) - inbag.get(t, 0) for t in written
-                                  if t != "/diagnostics"}
-            d["recorder_lost_total"] = int(sum(d["recorder_lost"].values()))
-            if hops:
-                d.update(h)
+        _loss_and_hops(d, out, scenario, clock, hops)
     shutil.rmtree(out, ignore_errors=True)
     return d
+
+
+def _published(logs: pathlib.Path) -> dict[str, int]:
+    """Messages published per topic, summed over the PUBLISHED lines of every node process."""
+    published: dict[str, int] = {}
+    for _, counts in _log_lines(logs, "PUBLISHED"):
+        for t, n in counts.items():
+            published[t] = published.get(t, 0) + int(n)
+    return published
+
+
+def _loss_and_hops(d: dict[str, Any], bag: pathlib.Path, scenario, clock: str, hops: bool) -> None:
+    """``recorder_lost`` per topic (and its total) from the bag and ``d["published"]``; the per-hop
+    latencies too if ``hops``. lost = messages of the run's ticks that were published but are not in
+    the bag (a node may publish after the scenario's end, e.g. a watchdog's failsafe output: not a
+    loss)."""
+    ticks = scenario.ticks
+    published = d.get("published") or {}
+    try:
+        h = bag_hops(bag, int(round(1e9 / scenario.params.sensors.rate)), clock == "realtime", ticks)
+    except Exception as exc:  # a bench figure, never a failure of the run
+        d["hops_error"] = f"{type(exc).__name__}: {exc}"
+        return
+    from .runner import RECORDED
+    inbag = h.pop("ticks_in_bag")
+    recorded = {t.full() for t in RECORDED} - {"/diagnostics"}   # a topic absent from the bag counts too
+    d["recorder_lost"] = {t: min(published.get(t, 0), ticks) - inbag.get(t, 0) for t in sorted(recorded)}
+    d["recorder_lost_total"] = int(sum(d["recorder_lost"].values()))
+    if hops:
+        d.update(h)
 
 
 # ---------------------------------------------------------------------------------------- the bench

@@ -128,3 +128,34 @@ def test_targets_of_a_run_that_flew_under_a_tripped_failsafe():
     assert bench.targets({"soak": grown})["soak"]["reached"] is False
     lossy = {**faulted, "recorder_lost_total": 1}
     assert bench.targets({"soak": lossy})["soak"]["reached"] is False
+
+
+def test_loss_counts_missing_messages_and_a_topic_absent_from_the_bag(tmp_path):
+    """recorder_lost per recorded topic = min(published, ticks) - distinct ticks in the bag; a topic
+    that was published but has no message in the bag is a loss too (not a topic left out)."""
+    import struct
+    import types
+
+    from quadmanip_bringup.bagfile import BagWriter
+    from quadmanip_bringup.runner import RECORDED
+
+    dt = 1_000_000
+    meas, acc = "/quadmanip/sim/measurement", "/quadmanip/control/joint_accel_cmd"
+    with BagWriter(tmp_path / "bag") as w:
+        w.add_topic(meas, "quadmanip_msgs/msg/Measurement")
+        w.add_topic(acc, "quadmanip_msgs/msg/JointAccelCommand")
+        for k in range(50):
+            cdr = b"\x00\x01\x00\x00" + struct.pack("<iI", k * dt // 10**9, k * dt % 10**9) + bytes(8)
+            w.write(meas, cdr, k * dt, k * dt)
+            if k != 17:                       # one message of the 50 published never reached the bag
+                w.write(acc, cdr, k * dt, k * dt)
+    scenario = types.SimpleNamespace(ticks=50, params=types.SimpleNamespace(sensors=types.SimpleNamespace(rate=1000.0)))
+    d = {"published": {meas: 50, acc: 50, "/quadmanip/control/actuator_cmd": 30, "/diagnostics": 3}}
+    bench._loss_and_hops(d, tmp_path / "bag", scenario, "realtime", hops=False)
+    assert d["recorder_lost"][meas] == 0
+    assert d["recorder_lost"][acc] == 1
+    assert d["recorder_lost"]["/quadmanip/control/actuator_cmd"] == 30
+    assert "/diagnostics" not in d["recorder_lost"]
+    assert set(d["recorder_lost"]) == {t.full() for t in RECORDED} - {"/diagnostics"}
+    assert d["recorder_lost_total"] == 31
+    assert "hops_us" not in d

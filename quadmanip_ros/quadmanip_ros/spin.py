@@ -137,6 +137,7 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
     signal.signal(signal.SIGTERM, on_signal)
     nodes = []
     loop = None
+    published = None
     try:
         for f in factories:
             nodes.append(f(stopper))
@@ -170,7 +171,6 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
         t_end = time.monotonic() + (drain_s if stopper.exit_code == 0 else 0.0)
         while time.monotonic() < t_end:
             spin_once(0.02)
-        print("PUBLISHED " + json.dumps({t: c[0] for t, c in published.items()}), flush=True)
         if publish_cost:
             print("PUBLISH_COST " + json.dumps({t: {"wall_us": round(c[1] / c[0] / 1e3, 1), "cpu_us": round(c[2] / c[0] / 1e3, 1)}
                                                  for t, c in published.items() if c[0]}), flush=True)
@@ -179,6 +179,8 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
             if loop.bus is not None:
                 print("LOCAL_DELIVERY " + json.dumps(loop.bus.describe()), flush=True)
     finally:
+        if published is not None:   # also when a node's fault ended the loop (e.g. the plant's state diverged)
+            print("PUBLISHED " + json.dumps({t: c[0] for t, c in published.items()}), flush=True)
         if loop is not None:
             loop.close()
         for n in nodes:
