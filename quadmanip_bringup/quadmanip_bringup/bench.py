@@ -745,8 +745,10 @@ def markdown(r: dict[str, Any]) -> str:
         lines += [f"## Soak: {s.get('soak_clock') or 'realtime'} `aircraft`, recorder on, `{SOAK_VARIANT}` "
                   f"({s['soak_duration_s']:g} s sim, loop wall {_f(sk.get('loop_wall_s'), '{:.0f}')} s)", ""]
         if not sk.get("available"):
-            lines.append(f"failed: {sk.get('error')}")
-        else:
+            rt = sk.get("realtime") or {}
+            lines += [f"failed: {sk.get('error')}" + (f" (at tick {rt.get('ticks')}; the figures below are up to "
+                                                      "there)" if rt else ""), ""]
+        if sk.get("available") or sk.get("processes"):
             rt = sk.get("realtime") or {}
             if sk.get("plant_fault"):
                 lines += [f"The flight failed, the bag is complete: {sk['plant_fault']}.", ""]

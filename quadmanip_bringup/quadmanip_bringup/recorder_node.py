@@ -5,6 +5,7 @@ Run: ``python -m quadmanip_bringup.recorder_node --ros-args -p output:=DIR -p to
 - Topics: parameter ``topics`` lists ``name:pkg/msg/Type``; empty means discover every topic of the
   graph (except ``exclude``) every ``discover_period`` seconds.
 - Subscriptions are ``raw=True`` (no deserialisation), reliable, volatile, keep-last ``qos_depth``.
+  Listed topics are stored with the publishers' profile keep-last ``offered_depth`` (0: ``qos_depth``).
   Discovered topics whose publishers are not all reliable are subscribed best-effort, as rosbag2 does.
 - Time: log time = receive time on the node's clock, as Jazzy's ``ros2 bag record`` does; with
   ``use_sim_time:=true`` that clock follows ``/clock`` (lockstep sim time; 0 before the first /clock).
@@ -114,6 +115,7 @@ class Recorder(Node):
         self.declare_parameter("topics", Parameter.Type.STRING_ARRAY, ro)
         self.declare_parameter("exclude", DEFAULT_EXCLUDE, ro)
         self.declare_parameter("qos_depth", 1000, ro)
+        self.declare_parameter("offered_depth", 0, ro)
         self.declare_parameter("compression", "zstd", ro)
         self.declare_parameter("chunk_size", 1024 * 1024, ro)
         self.declare_parameter("chunk_duration", 0.5, ro)
@@ -128,6 +130,7 @@ class Recorder(Node):
         except ParameterUninitializedException:
             specs = []
         depth = self._int("qos_depth", 1, 1_000_000)
+        offered_depth = self._int("offered_depth", 0, 1_000_000) or depth
         chunk_size = self._int("chunk_size", 4096, 1 << 30)
         chunk_duration = self._float("chunk_duration", 0.001, 60.0)
         self.discover_period = self._float("discover_period", 0.01, 60.0)
@@ -154,7 +157,7 @@ class Recorder(Node):
 
         self.qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
                               reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
-        self._offered_default = qos_yaml([QosProfile(depth=depth)])
+        self._offered_default = qos_yaml([QosProfile(depth=offered_depth)])
         try:
             self.writer = BagWriter(output, chunk_size=chunk_size,
                                     chunk_duration_ns=int(chunk_duration * 1e9),

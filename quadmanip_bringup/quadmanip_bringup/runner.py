@@ -29,6 +29,8 @@ DEPLOYMENTS = {
 }
 RECORDED = (T.CLOCK, T.MEASUREMENT, T.GROUND_TRUTH, T.CONTACT_WRENCH_TRUE, T.REFERENCE, T.JOINT_ACCEL_CMD,
             T.ACTUATOR_CMD, T.DOB_OUTPUT, T.CONTACT_WRENCH_ESTIMATE, T.ENVIRONMENT_ESTIMATE, T.DIAGNOSTICS)
+#: the recorder's keep-last depth per topic in realtime: 10 s at 1 kHz
+REALTIME_RECORDER_DEPTH = 10_000
 # subscribers of sim/measurement: impedance, dob, ftrls, reference, recorder
 MEASUREMENT_SUBSCRIBERS = 5
 
@@ -191,7 +193,11 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
             if clock == "lockstep" and not kill:   # every 1 kHz topic carries one message per tick: drain until then
                 rec_cmd += ["-p", f"expect_count:={scenario.ticks}"]
             # realtime: the recorder is off the control path; a lower CPU priority lets the plant and the
-            # controllers run first when the cores are short (its 1000-deep queues absorb the wait)
+            # controllers run first when the cores are short, and its reader queues absorb the wait:
+            # REALTIME_RECORDER_DEPTH messages per topic (1000, one second, lost ~490 per plant topic in
+            # a 10-minute soak here; docs/performance.md, "Soak")
+            depth = REALTIME_RECORDER_DEPTH if clock == "realtime" else T.DEPTH
+            rec_cmd += ["-p", f"qos_depth:={depth}", "-p", f"offered_depth:={T.DEPTH}"]
             rec = _start("recorder", rec_cmd, env, logdir,
                          nice=default_recorder_nice(clock) if recorder_nice is None else recorder_nice,
                          cpus=plan.get("recorder"))
