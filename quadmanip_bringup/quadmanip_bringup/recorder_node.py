@@ -22,6 +22,9 @@ Run: ``python -m quadmanip_bringup.recorder_node --ros-args -p output:=DIR -p to
   repair), writes it, closes the bag (metadata.yaml) and prints one line
   ``RECORDER_SUMMARY {"bag": ..., "received": {...}, "written": {...}}`` for the runner to compare
   with what was published. Exit status 0; 2 for an invalid parameter; 1 if writing failed.
+- Priority: ``writer_nice`` (0-19) lowers the priority of the recorder's Python thread (taking,
+  writing) and not of its DDS threads, so that behind a busy control loop the samples still move
+  from the publishers into the reader queues (``qos_depth``) while the writing waits.
 - Memory: every ``heap_trim_period`` seconds (default 1; 0 = never) the timer asks glibc
   (``malloc_trim``) to give the free pages of its heap back to the OS. When the recorder lags (in
   realtime it runs at nice 10 behind the control loop), its list of pending messages and the DDS
@@ -124,6 +127,7 @@ class Recorder(Node):
         self.declare_parameter("take_batch", 64, ro)
         self.declare_parameter("expect_count", 0, ro)
         self.declare_parameter("heap_trim_period", 1.0, ro)
+        self.declare_parameter("writer_nice", 0, ro)
 
         try:
             specs = list(self.get_parameter("topics").value)
@@ -136,6 +140,7 @@ class Recorder(Node):
         self.discover_period = self._float("discover_period", 0.01, 60.0)
         self.take_batch = self._int("take_batch", 1, 100_000)
         self.expect_count = self._int("expect_count", 0, 1 << 62)
+        self.writer_nice = self._int("writer_nice", 0, 19)
         trim_period = self._float("heap_trim_period", 0.0, 3600.0)
         self._trim = HeapTrim(trim_period) if trim_period > 0 else None
         compression = self.get_parameter("compression").value
@@ -492,6 +497,13 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         executor = SingleThreadedExecutor()
         executor.add_node(recorder)
+        if recorder.writer_nice:
+            # this thread only (Linux: a thread id in PRIO_PROCESS); the DDS threads, created with the
+            # node, keep the process's priority and go on filling the reader queues
+            import os
+            import threading
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(),
+                           os.getpriority(os.PRIO_PROCESS, 0) + recorder.writer_nice)
         probe = MemoryProbe.from_env()
         if probe is not None:
             recorder.create_timer(probe.after_s, probe.first, clock=Clock())

@@ -198,9 +198,13 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
             # a 10-minute soak here; docs/performance.md, "Soak")
             depth = REALTIME_RECORDER_DEPTH if clock == "realtime" else T.DEPTH
             rec_cmd += ["-p", f"qos_depth:={depth}", "-p", f"offered_depth:={T.DEPTH}"]
-            rec = _start("recorder", rec_cmd, env, logdir,
-                         nice=default_recorder_nice(clock) if recorder_nice is None else recorder_nice,
-                         cpus=plan.get("recorder"))
+            # the nice value goes to the recorder's Python thread only (taking and writing): its DDS
+            # threads, which move samples from the writers into those queues, keep priority 0. With the
+            # whole process at nice 10 they too starved for over a second and the publishers' keep-last
+            # 1000 histories dropped samples before the recorder had them (30 /clock messages in 600 s).
+            rec_nice = default_recorder_nice(clock) if recorder_nice is None else recorder_nice
+            rec_cmd += ["-p", f"writer_nice:={rec_nice}"]
+            rec = _start("recorder", rec_cmd, env, logdir, cpus=plan.get("recorder"))
             procs.append(rec)
             deadline = time.monotonic() + 60
             while "RECORDER_READY" not in rec.log.read_text(errors="replace"):
