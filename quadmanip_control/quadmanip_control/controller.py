@@ -250,6 +250,7 @@ class ImpedanceStage:
         self.ddzeta_des = np.zeros(6)
         from quadmanip_model.kinematics import KinematicState
         self._ks = KinematicState()      # kinematics of this tick (Kinematics.evaluate)
+        self.last_tick: Optional[int] = None   # catch_up_to: the tick of the last computed measurement
         self._v6 = np.zeros(6)
         self._ref_good = (np.zeros(6), np.zeros(6), np.zeros(6))
         self._F_good = np.zeros(6)
@@ -286,11 +287,19 @@ class ImpedanceStage:
         self._F_good[:] = 0.0
         self.faults = 0
         self.last_fault = ''
+        self.last_tick = None
         self._primed = True
 
     def _fault(self, why: str) -> None:
         self.faults += 1
         self.last_fault = why
+
+    def catch_up_to(self, tick: int, q_meas: np.ndarray) -> int:
+        """``catch_up`` over the ticks since the one last given here (nothing the first time after
+        construction or ``reset``): for callers that know each measurement's tick. Returns the ticks
+        advanced."""
+        last, self.last_tick = self.last_tick, int(tick)
+        return self.catch_up(q_meas, self.last_tick - last) if last is not None else 0
 
     def catch_up(self, q_meas: np.ndarray, gap: int) -> int:
         """The ``gap - 1`` ticks before this one were not computed (realtime: backlog skipped or
@@ -470,6 +479,8 @@ class DObStage:
         self._zt = np.zeros(6)
         self.ddzeta_hold = np.zeros(6)
         self.zeta_hold = np.zeros(6)
+        self.last_tick: Optional[int] = None   # catch_up_to: the tick of the last computed measurement
+        self._held = (np.zeros(6), np.zeros(2), np.zeros(2))   # catch_up: what the actuators held
         self.holding = False
         self.hold_ticks = 0
         self.faults = 0
@@ -508,11 +519,19 @@ class DObStage:
         self.holding = False
         self.faults = 0
         self.last_fault = ''
+        self.last_tick = None
         self._primed = True
 
     def _fault(self, why: str) -> None:
         self.faults += 1
         self.last_fault = why
+
+    def catch_up_to(self, tick: int, q_meas: np.ndarray) -> int:
+        """``catch_up`` over the ticks since the one last given here (nothing the first time after
+        construction or ``reset``): for callers that know each measurement's tick. Returns the ticks
+        advanced."""
+        last, self.last_tick = self.last_tick, int(tick)
+        return self.catch_up(q_meas, self.last_tick - last) if last is not None else 0
 
     def catch_up(self, q_meas: np.ndarray, gap: int) -> int:
         """The ``gap - 1`` ticks before this one were not computed (realtime). Over them the
@@ -522,7 +541,10 @@ class DObStage:
         Returns the ticks advanced."""
         if not self._primed:
             return 0
-        self._held = (self.zeta_dob.tau.copy(), self.sigma_dob.tau.copy(), self.sigma_ref.sigma_r.copy())
+        tz, ts, sig_r = self._held
+        tz[:] = self.zeta_dob.tau
+        ts[:] = self.sigma_dob.tau
+        sig_r[:] = self.sigma_ref.sigma_r
         return _advance_over_gap(self.q_last, q_meas, gap, self._catch_up_tick)
 
     def _catch_up_tick(self, qi: np.ndarray) -> None:

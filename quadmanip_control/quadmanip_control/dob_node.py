@@ -71,7 +71,6 @@ class DObNode(Node):
         self._last_out = -1
         self.stats = LoopStats(self.ctrl.cfg.dt)
         self.counters = {"held_ticks": 0, "position_hold_ticks": 0, "catch_up_ticks": 0}
-        self._last_meas_k: int | None = None     # the last tick computed from its measurement
         self.diag = diag.DiagnosticsTask(self, self._diagnostics)
         rec = 1 if v("graph_recorder") else 0
         self.ready = ReadinessAnnouncer(self, [(self.pub_u, 1 + rec), (self.pub_dob, 1 + rec)])
@@ -119,10 +118,8 @@ class DObNode(Node):
         if not st.primed or (not self.inputs.lockstep and k <= self._last_out):
             return                  # nothing measured yet / this tick was answered already (realtime)
         t0 = time.perf_counter()
-        if m is not None:
-            if self._last_meas_k is not None and k - self._last_meas_k > 1:   # ticks not computed
-                self.counters["catch_up_ticks"] += st.catch_up(m.q, k - self._last_meas_k)
-            self._last_meas_k = k
+        if m is not None:                  # ticks not computed since the last one: filters caught up
+            self.counters["catch_up_ticks"] += st.catch_up_to(k, m.q)
         u, tau, tau_dis = st.step(m.q if m is not None else None, a.ddzeta_des if a is not None else None)
         status = st.status | ((a.status & STATUS_PROPAGATED) if a is not None else 0)
         ns = stamp_ns(m.header.stamp) if m is not None else k * self.dt_ns

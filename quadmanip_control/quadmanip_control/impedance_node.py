@@ -75,7 +75,6 @@ class ImpedanceNode(Node):
         self._out = JointAccelCommand()
         self.stats = LoopStats(self.ctrl.cfg.dt)
         self.counters = {"held_ticks": 0, "estimate_stale": 0, "reference_stale": 0, "catch_up_ticks": 0}
-        self._last_meas_k: int | None = None     # the last tick computed from its measurement
         self.diag = diag.DiagnosticsTask(self, self._diagnostics)
         rec = 1 if v("graph_recorder") else 0
         self.ready = ReadinessAnnouncer(self, [(self.pub, 1 + rec)])
@@ -121,10 +120,8 @@ class ImpedanceNode(Node):
         if not st.primed:
             return                                   # nothing measured yet: nothing to hold
         t0 = time.perf_counter()
-        if m is not None:
-            if self._last_meas_k is not None and k - self._last_meas_k > 1:   # ticks not computed
-                self.counters["catch_up_ticks"] += st.catch_up(m.q, k - self._last_meas_k)
-            self._last_meas_k = k
+        if m is not None:                            # ticks not computed since the last one: filters caught up
+            self.counters["catch_up_ticks"] += st.catch_up_to(k, m.q)
         ref = (r.chi, r.dchi, r.ddchi) if r is not None else None
         dd = st.step(m.q if m is not None else None, ref, e.contact_wrench if e is not None else None,
                      estimate_stale=estimate_stale)

@@ -82,3 +82,16 @@ def test_catch_up_ignores_what_it_cannot_use(fresh, hover_q):
     # a gap longer than MAX_CATCH_UP: only its last MAX_CATCH_UP ticks are filled
     assert imp.catch_up(hover_q + 0.001, MAX_CATCH_UP + 50) == MAX_CATCH_UP
     assert c.dob.catch_up(hover_q + 0.001, MAX_CATCH_UP + 50) == MAX_CATCH_UP
+
+
+def test_catch_up_to_counts_the_ticks_between_the_ticks_it_is_given(fresh, hover_q):
+    """The tick bookkeeping of the nodes: nothing before the first tick (or after reset), then the
+    ticks missed between two given ticks."""
+    c = fresh()
+    for stage in (c.impedance, c.dob):
+        assert stage.catch_up_to(5, hover_q) == 0          # the first tick: nothing to fill
+        assert stage.catch_up_to(6, hover_q) == 0          # consecutive
+        assert stage.catch_up_to(9, hover_q + 1e-4) == 2   # ticks 7 and 8 were not computed
+    c.impedance.reset(hover_q)
+    c.dob.reset(hover_q)
+    assert c.impedance.catch_up_to(20, hover_q) == 0 and c.dob.catch_up_to(20, hover_q) == 0

@@ -224,6 +224,7 @@ class ContactEstimator:
         self._u = np.empty(28)              # inputs of the SVF bank
         self._chi_m = np.zeros(6)           # chi_e(q_meas), Euler angles unwrapped (continuous)
         self._chi_init = False
+        self.last_tick: Optional[int] = None   # catch_up_to: the tick of the last computed step
         self._Y = np.empty((NQ, self.n_h))
         self._tau_f = np.empty(NQ)
         self.F_e_hat = np.zeros(6)
@@ -253,6 +254,12 @@ class ContactEstimator:
         return self.ftrls.skipped
 
     # ---------------------------------------------------------------- the tick
+    def catch_up_to(self, tick: int, q_meas: np.ndarray) -> int:
+        """``catch_up`` over the ticks since the one last given here (nothing the first time): for
+        callers that know each measurement's tick. Returns the ticks advanced."""
+        last, self.last_tick = self.last_tick, int(tick)
+        return self.catch_up(q_meas, self.last_tick - last) if last is not None else 0
+
     def catch_up(self, q_meas: np.ndarray, gap: int, max_ticks: int = 200) -> int:
         """The ``gap - 1`` ticks before this one were not computed (realtime: no DOb output came for
         them). Advance the state-variable filters over them as if they had run: q and chi_e linear

@@ -64,7 +64,6 @@ class FTRLSNode(Node):
         self._last_out = -1
         self.stats = LoopStats(self.est.dt)
         self.counters = {"skipped_ticks": 0, "catch_up_ticks": 0}
-        self._last_k: int | None = None          # the last tick computed
         self.diag = diag.DiagnosticsTask(self, self._diagnostics)
         rec = 1 if v("graph_recorder") else 0
         self.ready = ReadinessAnnouncer(self, [(self.pub_e, 1 + rec), (self.pub_w, rec)])
@@ -105,9 +104,7 @@ class FTRLSNode(Node):
             return
         t0 = time.perf_counter()
         e = self.est
-        if self._last_k is not None and k - self._last_k > 1:      # ticks not computed
-            self.counters["catch_up_ticks"] += e.catch_up(m.q, k - self._last_k)
-        self._last_k = k
+        self.counters["catch_up_ticks"] += e.catch_up_to(k, m.q)   # ticks not computed since the last one
         F = e.step(m.q, d.tau, d.tau_dis_hat)
         ns = stamp_ns(m.header.stamp)
         self.pub_w.publish(convert.wrench(self._m_w, ns, F))

@@ -295,3 +295,14 @@ def test_catch_up_keeps_the_filters_time_base(model):
     np.testing.assert_allclose(gapped.dchi_hat, every.dchi_hat, rtol=1e-6, atol=1e-9)
     assert plain.dchi_hat[0] > 0.8 * gap * every.dchi_hat[0]
     assert gapped.catch_up(q0 * np.nan, 5) == 0
+
+
+def test_catch_up_to_fills_the_ticks_between_given_ticks():
+    e = ContactEstimator(Params.load())
+    q = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, -1.0, 1.7])
+    tau = np.zeros(8)
+    assert e.catch_up_to(0, q) == 0
+    e.step(q, tau, tau)
+    assert e.catch_up_to(1, q) == 0
+    e.step(q, tau, tau)
+    assert e.catch_up_to(4, q) == 2 and e.ticks == 4
