@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 from quadmanip_ros import topics as T
 
+from .ddsprofile import PROFILES_ENV, reader_reservation_xml, user_profiles_file
 from .isolation import acquire_domain
 from .scenario import Scenario
 
@@ -53,6 +54,20 @@ class Proc:
     name: str
     popen: subprocess.Popen
     log: pathlib.Path
+
+
+def recorder_env(env: dict[str, str], logdir: pathlib.Path, depth: int) -> tuple[dict[str, str], int]:
+    """The recorder's environment: ``env`` plus a Fast DDS profiles file (written to ``logdir``, which
+    ends up in the bag's ``logs/``) that reserves ``depth`` samples of the reader queue of every 1 kHz
+    recorded topic when it is created (:mod:`.ddsprofile`): then a lag does not grow its memory.
+    Returns (environment, samples reserved per topic); 0 and ``env`` unchanged if the user named a
+    profiles file of their own, which wins."""
+    if user_profiles_file(env) is not None:
+        return env, 0
+    path = logdir / "recorder_fastdds_profiles.xml"
+    path.write_text(reader_reservation_xml({t.full(): depth for t in RECORDED if t.rate_hz >= 1000.0}),
+                    encoding="utf-8")
+    return {**env, PROFILES_ENV[0]: str(path)}, depth
 
 
 def default_recorder_nice(clock: str) -> int:
@@ -204,7 +219,8 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
             # 1000 histories dropped samples before the recorder had them (30 /clock messages in 600 s).
             rec_nice = default_recorder_nice(clock) if recorder_nice is None else recorder_nice
             rec_cmd += ["-p", f"writer_nice:={rec_nice}"]
-            rec = _start("recorder", rec_cmd, env, logdir, cpus=plan.get("recorder"))
+            rec_env, reserved = recorder_env(env, logdir, depth)
+            rec = _start("recorder", rec_cmd, rec_env, logdir, cpus=plan.get("recorder"))
             procs.append(rec)
             deadline = time.monotonic() + 60
             while "RECORDER_READY" not in rec.log.read_text(errors="replace"):
@@ -268,7 +284,7 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
                 _stop(p)
         # the plant ran to the end but under its command failsafe: the bag is complete, the run failed
         result = {"wall_s": wall, "recorder": summary, "domain_id": lease.domain_id, "bag": str(out),
-                  "killed": killed}
+                  "killed": killed, "recorder_reserved": reserved if record else None}
         faults = [ln for ln in plant_proc.log.read_text(errors="replace").splitlines() if ln.startswith("PLANT_FAULT ")]
         if faults:
             raise PlantFault(f"the plant reported a fault: {faults[-1][len('PLANT_FAULT '):]}; bag kept in {out}",
