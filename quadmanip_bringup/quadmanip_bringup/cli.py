@@ -12,6 +12,8 @@ def main(argv: list[str] | None = None) -> int:
     run_cmd.add_parser(sub)
     from . import bench
     bench.add_parser(sub)
+    from . import rtstudy
+    rtstudy.add_parser(sub)
     bag = sub.add_parser("bag", help="bag tools")
     bag_sub = bag.add_subparsers(dest="bag_command", required=True)
     repair_p = bag_sub.add_parser("repair", help="rebuild metadata.yaml from the .mcap files "

@@ -20,9 +20,27 @@ others react as the nodes' latched watchdogs make them react once tripped (docs/
 contact wrench, flagged; no reference -> the last good pose held; no DOb -> the plant's command
 failsafe (`quadmanip_sim.failsafe`: the last command for ``command_hold`` s, then hover). The wall
 time a watchdog waits before it trips costs no sim time in lockstep, so the reaction starts at once.
+
+Realtime effects (``run(realtime=RealtimeEffects(...))``; none by default): what a realtime graph on
+a loaded machine does to the loop, reproduced deterministically with the same cores, to study how much
+of it the loop tolerates (docs/performance.md, "Realtime effects in the engine"). Not a lockstep
+reproduction: with any effect the run is no longer the graph's lockstep.
+- ``delay`` ticks: the plant applies at tick k the newest command computed at or before k - delay
+  (the sensor-to-actuator latency; u_0 before the first arrives). The cores believe, as the nodes
+  do, that their command acts at once. With ``delay_p99`` each command gets its own delay, log-normal
+  with median ``delay`` and that 99th percentile (the measured latency has a long tail); a command
+  that arrives after a newer one is refused, as the plant's input guard refuses it.
+- ``compute_fraction`` (0, 1]: each tick the controllers (reference, impedance, DOb, FTRLS: the
+  `aircraft` container) compute with this probability (seeded ``seed``), else the tick goes
+  uncomputed, as the nodes skip a backlog; ``stalls`` [(t_start s, duration s)]: no tick computed in
+  those spans (a machine stall of the container). On the next computed tick every stage first
+  catches up over the gap (``catch_up``, as the nodes do).
+- ``command_timeout`` s: a plant that receives no command for that long trips its command failsafe
+  (the plant node's ``realtime_command_timeout``), re-armed when one arrives.
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -38,6 +56,42 @@ from quadmanip_sim.failsafe import DEFAULT_COMMAND_HOLD, CommandFailsafe, nomina
 from quadmanip_sim.plant import Plant
 
 from .scenario import Scenario
+
+@dataclass(frozen=True)
+class RealtimeEffects:
+    """See the module docstring, "Realtime effects". Validated on construction (ValueError naming the field)."""
+    delay: int = 0
+    delay_p99: int = 0
+    compute_fraction: float = 1.0
+    stalls: tuple = ()
+    command_timeout: float = 0.05
+    seed: int = 0
+
+    def __post_init__(self):
+        if not isinstance(self.delay, int) or isinstance(self.delay, bool) or self.delay < 0:
+            raise ValueError(f"delay = {self.delay!r}: allowed an integer >= 0 (ticks)")
+        if not isinstance(self.delay_p99, int) or isinstance(self.delay_p99, bool) or not (
+                self.delay_p99 == 0 or self.delay_p99 >= max(self.delay, 1)):
+            raise ValueError(f"delay_p99 = {self.delay_p99!r}: allowed 0 (a fixed delay) or an integer "
+                             f">= delay ({self.delay}) and >= 1 (ticks)")
+        if not (isinstance(self.compute_fraction, (int, float)) and 0.0 < self.compute_fraction <= 1.0):
+            raise ValueError(f"compute_fraction = {self.compute_fraction!r}: allowed (0, 1]")
+        for span in self.stalls:
+            if len(span) != 2 or not (span[0] >= 0.0 and span[1] > 0.0):
+                raise ValueError(f"stalls: {span!r}: allowed (t_start >= 0, duration > 0) in s")
+        if not self.command_timeout > 0.0:
+            raise ValueError(f"command_timeout = {self.command_timeout!r}: allowed > 0 s")
+
+
+    def draw_delay(self, rng: np.random.Generator) -> int:
+        """The delay of one command [ticks]: ``delay``, or with ``delay_p99`` log-normal with median
+        ``max(delay, 1)`` and 99th percentile ``delay_p99`` (at most 1000)."""
+        if not self.delay_p99:
+            return self.delay
+        med = max(self.delay, 1)
+        sigma = math.log(self.delay_p99 / med) / 2.3263478740408408     # z of the 99th percentile
+        return min(1000, int(round(med * math.exp(sigma * rng.standard_normal()))))
+
 
 STATUS_DAMPED = 4
 STATUS_HOLD = 1
@@ -106,10 +160,25 @@ class Engine:
     # ------------------------------------------------------------------ the loop
     def run(self, ticks: int | None = None, progress: Callable[[int, int, float], None] | None = None,
             on_tick: Callable[[int, dict], None] | None = None, outages: dict | None = None,
-            command_hold: float = DEFAULT_COMMAND_HOLD) -> EngineResult:
+            command_hold: float = DEFAULT_COMMAND_HOLD, realtime: RealtimeEffects | None = None) -> EngineResult:
+        from collections import deque
+
         from quadmanip_ros import convert  # message filling shared with the nodes (no rclpy.init needed)
 
         n = self.scenario.ticks if ticks is None else int(ticks)
+        rt = realtime
+        in_flight: deque = deque()          # realtime: (arrival tick, tick computed, u) on their way to the plant
+        stalled: set[int] = set()
+        if rt is not None:
+            for t_s, d_s in rt.stalls:
+                k_s = int(round(t_s / self.dt))
+                stalled.update(range(k_s, k_s + max(1, int(round(d_s / self.dt)))))
+            rt_rng = np.random.default_rng(rt.seed)
+            timeout_ticks = int(round(rt.command_timeout / self.dt))
+        last_computed = None
+        last_arrival = 0
+        applied_tick = -1
+        uncomputed = catch_up_ticks = 0
         down = {}
         for block, span in (outages or {}).items():
             if block not in BLOCKS:
@@ -141,11 +210,22 @@ class Engine:
             if k == 0:
                 gen = reference_from_scenario(ctrl.kin.end_effector(q_meas), self._ref_scenario)
             chi_r, dchi_r, ddchi_r = gen.sample(k * self.dt)
-            ref_alive = not is_down("reference", k)
-            # 3. impedance
             if k == 0:
                 imp.reset(q_meas)
-            imp_alive = not is_down("impedance", k)
+            computed = rt is None or k == 0 or (
+                k not in stalled and (rt.compute_fraction >= 1.0 or rt_rng.random() < rt.compute_fraction))
+            if not computed:
+                uncomputed += 1
+            elif last_computed is not None and k - last_computed > 1:      # realtime: a gap to catch up
+                gap = k - last_computed
+                catch_up_ticks += imp.catch_up(q_meas, gap)
+                dob.catch_up(q_meas, gap)
+                est.catch_up(q_meas, gap)
+            if computed:
+                last_computed = k
+            ref_alive = computed and not is_down("reference", k)
+            # 3. impedance
+            imp_alive = computed and not is_down("impedance", k)
             if imp_alive:
                 dd = imp.step(q_meas, (chi_r, dchi_r, ddchi_r) if ref_alive else None, F_prev,
                               estimate_stale=F_prev is None and k > 0)
@@ -153,14 +233,17 @@ class Engine:
             # 4. DOb
             if k == 0:
                 dob.reset(q_meas, ctrl.dynamics.gravity(q_meas))
-            dob_alive = not is_down("dob", k)
+            dob_alive = computed and not is_down("dob", k)
             if dob_alive:
                 u, tau, tau_dis = dob.step(q_meas, dd if imp_alive else None)
                 u_status = dob.status | ((acc_status & STATUS_PROPAGATED) if imp_alive else 0)
                 status_ticks[u_status] = status_ticks.get(u_status, 0) + 1
             # 5. FTRLS
             est_alive = dob_alive and not is_down("estimator", k)
-            F = est.step(q_meas, tau, tau_dis) if est_alive else None
+            if not computed:
+                F = F_prev      # nothing new: the impedance stage uses the last estimate it received
+            if computed:
+                F = est.step(q_meas, tau, tau_dis) if est_alive else None
             if rec:
                 tr = plant.truth()
                 self._rec("clock", convert.clock(m["clock"], ns), ns)
@@ -183,17 +266,37 @@ class Engine:
                                                          est.forgetting_factor, est.residual_norm, est.skipped,
                                                          0 if est.accepted else 1), ns)
             # 6. plant (the command failsafe when the DOb is down)
-            if dob_alive:
-                if failsafe.active:
-                    failsafe.rearm()
-                u_plant = u
-            else:
-                if not failsafe.active:
-                    failsafe.trip(k, u_last)
-                u_plant = failsafe.command(k, plant.truth().q)
+            if rt is None:
+                if dob_alive:
+                    if failsafe.active:
+                        failsafe.rearm()
+                    u_plant = u
+                else:
+                    if not failsafe.active:
+                        failsafe.trip(k, u_last)
+                    u_plant = failsafe.command(k, plant.truth().q)
+            else:   # realtime: the newest command that has arrived; the watchdog counts from its arrival
+                if dob_alive:
+                    in_flight.append((k + rt.draw_delay(rt_rng), k, np.array(u)))
+                arrived = [c for c in in_flight if c[0] <= k]
+                if arrived:
+                    newest = max(arrived, key=lambda c: c[1])
+                    in_flight = deque(c for c in in_flight if c[0] > k)
+                    if newest[1] > applied_tick:        # an older one arriving late is refused, as the plant's guard does
+                        applied_tick, last_arrival = newest[1], k
+                        if failsafe.active:
+                            failsafe.rearm()
+                        u_last[:] = newest[2]
+                if k - last_arrival > timeout_ticks or is_down("dob", k):
+                    if not failsafe.active:
+                        failsafe.trip(k, u_last)
+                    u_plant = failsafe.command(k, plant.truth().q)
+                else:
+                    u_plant = u_last if k > 0 or not in_flight else in_flight[0][2]
             u_last[:] = u_plant
             if on_tick is not None:
-                on_tick(k, {"q_meas": q_meas, "u": u_plant, "F_e_hat": F, "ddzeta_des": dd, "chi_r": chi_r,
+                on_tick(k, {"q_meas": q_meas, "u": u_plant, "u_cmd": u if dob_alive else None,
+                            "F_e_hat": F, "ddzeta_des": dd, "chi_r": chi_r,
                             "u_status": u_status if dob_alive else None, "failsafe": failsafe.mode})
             F_prev = F
             plant.step(u_plant)
@@ -211,4 +314,5 @@ class Engine:
                                     "position_hold_ticks": dob.hold_ticks, "failsafe_trips": failsafe.trips,
                                     "failsafe_hold_ticks": failsafe.hold_ticks_applied,
                                     "failsafe_hover_ticks": failsafe.hover_ticks_applied,
-                                    "u_status_ticks": status_ticks})
+                                    "u_status_ticks": status_ticks, "uncomputed_ticks": uncomputed,
+                                    "catch_up_ticks": catch_up_ticks})
