@@ -65,13 +65,34 @@ def cases(duration: float) -> list[tuple[str, RealtimeEffects]]:
     ]
 
 
+#: ``--long``: the exposure grid, 150 ms stalls every LONG_STALL_EVERY_S s with the measured effects
+LONG_STALL_EVERY_S, LONG_SEEDS = 5.0, (0, 1, 2)
+
+
+def long_cases(duration: float) -> list[tuple[str, RealtimeEffects, bool]]:
+    """(name, effects, uncapped): each seed with the DObs' and estimator's catch-up capped at the
+    plant's command timeout (the code as it is) and without the cap (as before session 5)."""
+    f, d, p99 = MEASURED_FRACTION, MEASURED_DELAY, MEASURED_DELAY_P99
+    stalls = tuple((t, 0.15) for t in np.arange(8.0, duration - 1.0, LONG_STALL_EVERY_S))
+    out = []
+    for seed in LONG_SEEDS:
+        eff = RealtimeEffects(delay=d, delay_p99=p99, compute_fraction=f, stalls=stalls, seed=seed)
+        out.append((f"seed {seed}, catch-up capped", eff, False))
+        out.append((f"seed {seed}, catch-up not capped", eff, True))
+    return out
+
+
 class _Lost(Exception):
     pass
 
 
-def fly(duration: float, effects: RealtimeEffects, scenario: str = "paper") -> dict[str, Any]:
-    """One case: the engine over ``duration`` s with ``effects``; the figures of the module docstring."""
+def fly(duration: float, effects: RealtimeEffects, scenario: str = "paper",
+        uncapped: bool = False) -> dict[str, Any]:
+    """One case: the engine over ``duration`` s with ``effects``; the figures of the module docstring.
+    ``uncapped``: the DObs and the estimator catch up over gaps of any length (as before session 5)."""
     eng = Engine(load(scenario, [f"duration={duration}"]), record_truth=False)
+    if uncapped:
+        eng.ctrl.dob.catch_up_max_gap = eng.estimator.catch_up_max_gap = 10 ** 9
     tilt, err = [], []
 
     def on_tick(k: int, d: dict) -> None:
@@ -82,7 +103,8 @@ def fly(duration: float, effects: RealtimeEffects, scenario: str = "paper") -> d
         if not a < TILT_LOST_DEG:
             raise _Lost(f"tilt {a:.0f} deg")
     t0 = time.perf_counter()
-    out: dict[str, Any] = {"delay_ticks": effects.delay, "delay_p99_ticks": effects.delay_p99,
+    out: dict[str, Any] = {"uncapped": uncapped, "seed": effects.seed,
+                           "delay_ticks": effects.delay, "delay_p99_ticks": effects.delay_p99,
                            "compute_fraction": effects.compute_fraction,
                            "stalls": [list(s) for s in effects.stalls]}
     try:
@@ -103,7 +125,8 @@ def fly(duration: float, effects: RealtimeEffects, scenario: str = "paper") -> d
 def markdown(r: dict[str, Any]) -> str:
     lines = [f"# quadmanip rtstudy -- {r['date']}", "",
              f"Engine, scenario '{r['scenario']}', {r['duration_s']:g} s per case; commit {r['commit']}. "
-             f"Stalls at {', '.join(f'{t:g}' for t in STALL_TIMES)} s. Figures after {SETTLE_S:g} s.", "",
+             + (f"Stalls of 150 ms every {LONG_STALL_EVERY_S:g} s from 8 s. " if r.get("long") else
+              f"Stalls at {', '.join(f'{t:g}' for t in STALL_TIMES)} s. ") + f"Figures after {SETTLE_S:g} s.", "",
              "| case | flew | max tilt (deg) | RMS EE error (mm) | uncomputed | failsafe trips / hover ticks |",
              "|---|---|---|---|---|---|"]
     for name, c in r["cases"].items():
@@ -126,33 +149,39 @@ def add_parser(sub) -> None:
     p = sub.add_parser("rtstudy", help="realtime effects (delay, uncomputed ticks, stalls) on the engine: "
                                        "what the loop tolerates", description=__doc__,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--duration", type=float, default=30.0, help="sim seconds per case (default 30)")
+    p.add_argument("--duration", type=float, help="sim seconds per case (default 30; --long 300)")
+    p.add_argument("--long", action="store_true",
+                   help=f"the exposure grid instead: 150 ms stalls every {LONG_STALL_EVERY_S:g} s with the "
+                        "measured effects, seeds 0-2, the DOb catch-up capped and not")
     p.add_argument("--scenario", default="paper")
     p.add_argument("--out", type=pathlib.Path, default=RESULTS_DIR, help="results directory")
     p.set_defaults(func=main)
 
 
 def main(args) -> int:
+    if args.duration is None:
+        args.duration = 300.0 if args.long else 30.0
     if not (args.duration > SETTLE_S):
         print(f"quadmanip rtstudy: --duration {args.duration}: must be > {SETTLE_S:g} s", file=sys.stderr)
         return 2
-    grid = cases(args.duration)
+    grid = long_cases(args.duration) if args.long else [(n, e, False) for n, e in cases(args.duration)]
     r: dict[str, Any] = {"date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "commit": _commit(),
-                         "scenario": args.scenario, "duration_s": args.duration,
+                         "scenario": args.scenario, "duration_s": args.duration, "long": bool(args.long),
                          "machine": {"nproc": os.cpu_count(), "platform": platform.platform()},
                          "cases": {}}
     try:
-        for i, (name, eff) in enumerate(grid, 1):
+        for i, (name, eff, uncapped) in enumerate(grid, 1):
             print(f"rtstudy: [{i}/{len(grid)}] {name} ...", file=sys.stderr, flush=True)
-            r["cases"][name] = c = fly(args.duration, eff, args.scenario)
+            r["cases"][name] = c = fly(args.duration, eff, args.scenario, uncapped)
             print(f"rtstudy:   {'flew' if c['flew'] else 'diverged at %.2f s' % c['diverged_at_s']}, "
                   f"max tilt {c['max_tilt_deg']} deg ({c['wall_s']} s)", file=sys.stderr, flush=True)
     except ScenarioError as exc:
         print(f"quadmanip rtstudy: {exc}", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "rtstudy-latest.json").write_text(json.dumps(r, indent=1) + "\n", encoding="utf-8")
+    stem = "rtstudy-long-latest" if args.long else "rtstudy-latest"
+    (args.out / f"{stem}.json").write_text(json.dumps(r, indent=1) + "\n", encoding="utf-8")
     md = markdown(r)
-    (args.out / "rtstudy-latest.md").write_text(md, encoding="utf-8")
+    (args.out / f"{stem}.md").write_text(md, encoding="utf-8")
     print(md)
     return 0

@@ -123,3 +123,14 @@ def test_with_jitter_the_plant_applies_the_newest_command_that_has_arrived():
     # applied command stays far below the p99 of the delays (correlated lateness is what stalls model)
     assert lags.max() < 30
     assert res.faults["failsafe_trips"] == 0
+
+
+def test_rtstudy_long_grid_pairs_each_seed_capped_and_not():
+    from quadmanip_bringup import rtstudy
+    grid = rtstudy.long_cases(300.0)
+    assert [u for _, _, u in grid] == [False, True] * len(rtstudy.LONG_SEEDS)
+    eff = grid[0][1]
+    assert len(eff.stalls) == len(np.arange(8.0, 299.0, rtstudy.LONG_STALL_EVERY_S))
+    assert all(d == 0.15 for _, d in eff.stalls) and max(t for t, _ in eff.stalls) < 299.0
+    out = rtstudy.fly(5.5, RealtimeEffects(stalls=((1.0, 0.1),)), uncapped=True)
+    assert out["uncapped"] and out["flew"]

@@ -184,6 +184,16 @@ def _sanitize_q(q_meas: np.ndarray, q_last: np.ndarray, dq_hat: np.ndarray, dt: 
 #: filled, and the first of them still spans the rest of the gap (a velocity over-estimate, as with
 #: no catch-up); the failsafes act long before (the measurement timeouts are 20 ms).
 MAX_CATCH_UP = 200
+#: the longest gap over which the DObs (and the estimator) catch up (ticks): the plant's realtime
+#: command watchdog (`realtime_command_timeout`, 0.05 s) trips after that long without a command and
+#: the plant then applies its failsafe (the last command for `command_hold`, then the hover input),
+#: not the held command the catch-up would assume. Told the held command over a stall of 150 ms, the
+#: observers took the difference for a disturbance and the vehicle diverged in 2 of 3 seeded 300 s
+#: engine runs (150 ms stalls every 5 s, 55 % of the ticks computed, 4 ms p50 / 26 ms p99 delay);
+#: with this cap all 3 flew (docs/performance.md, "Realtime effects in the engine"). Over a longer gap
+#: the observers step once, as before catch-up existed. The velocity filters of the impedance stage
+#: do not depend on the command and keep catching up (MAX_CATCH_UP).
+DOB_CATCH_UP_MAX_GAP = 50
 
 
 def _advance_over_gap(q_last: np.ndarray, q_meas: np.ndarray, gap: int, tick) -> int:
@@ -481,6 +491,7 @@ class DObStage:
         self.zeta_hold = np.zeros(6)
         self.last_tick: Optional[int] = None   # catch_up_to: the tick of the last computed measurement
         self._held = (np.zeros(6), np.zeros(2), np.zeros(2))   # catch_up: what the actuators held
+        self.catch_up_max_gap = DOB_CATCH_UP_MAX_GAP
         self.holding = False
         self.hold_ticks = 0
         self.faults = 0
@@ -538,8 +549,9 @@ class DObStage:
         actuators held the last command, so each DOb observes q linear from the last computed sample
         to ``q_meas`` and is told the held generalized force (exactly its input w had it run), and
         the sigma reference filter sees the held sigma_r. Call before ``step(q_meas, ...)``.
-        Returns the ticks advanced."""
-        if not self._primed:
+        Nothing over a gap longer than ``catch_up_max_gap`` (default DOB_CATCH_UP_MAX_GAP): there
+        the plant no longer held the command. Returns the ticks advanced."""
+        if not self._primed or int(gap) > self.catch_up_max_gap:
             return 0
         tz, ts, sig_r = self._held
         tz[:] = self.zeta_dob.tau

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from quadmanip_control.controller import MAX_CATCH_UP, Controller
+from quadmanip_control.controller import DOB_CATCH_UP_MAX_GAP, MAX_CATCH_UP, Controller
 
 
 def _ramp(q0, v, k, dt):
@@ -79,9 +79,22 @@ def test_catch_up_ignores_what_it_cannot_use(fresh, hover_q):
     assert imp.catch_up(bad, 5) == 0
     assert c.dob.catch_up(bad, 5) == 0
     np.testing.assert_array_equal(imp.state_vector(), before)
-    # a gap longer than MAX_CATCH_UP: only its last MAX_CATCH_UP ticks are filled
+    # a gap longer than MAX_CATCH_UP: only its last MAX_CATCH_UP ticks are filled (impedance)
     assert imp.catch_up(hover_q + 0.001, MAX_CATCH_UP + 50) == MAX_CATCH_UP
-    assert c.dob.catch_up(hover_q + 0.001, MAX_CATCH_UP + 50) == MAX_CATCH_UP
+
+
+def test_the_dobs_do_not_catch_up_a_gap_in_which_the_plant_stopped_holding_the_command(fresh, hover_q):
+    """Beyond the plant's command timeout its failsafe replaced the held command: the DObs then
+    step once (the impedance stage's velocity filters, which do not depend on the command, go on)."""
+    c = fresh()
+    dob = c.dob
+    before = dob.state_vector().copy()
+    assert dob.catch_up(hover_q + 0.001, DOB_CATCH_UP_MAX_GAP + 1) == 0
+    np.testing.assert_array_equal(dob.state_vector(), before)
+    assert dob.catch_up(hover_q + 0.001, DOB_CATCH_UP_MAX_GAP) == DOB_CATCH_UP_MAX_GAP - 1
+    assert c.impedance.catch_up(hover_q + 0.001, DOB_CATCH_UP_MAX_GAP + 1) == DOB_CATCH_UP_MAX_GAP
+    dob.catch_up_max_gap = 10**6                     # the cap is a plain attribute (studies)
+    assert dob.catch_up(hover_q + 0.002, 120) == 119
 
 
 def test_catch_up_to_counts_the_ticks_between_the_ticks_it_is_given(fresh, hover_q):

@@ -91,6 +91,12 @@ _CHOICES = {'regression_filter': ('svf', 'naive'), 'target': ('applied', 'dob'),
             'forgetting_mode': ('factor', 'rate')}
 
 
+#: the longest gap ``catch_up`` fills (ticks): the plant's realtime command watchdog (0.05 s) trips
+#: after that long, and from then on it applies its failsafe, not the held command that the
+#: regression target assumes (quadmanip_control.controller.DOB_CATCH_UP_MAX_GAP gives the evidence)
+CATCH_UP_MAX_GAP = 50
+
+
 class EstimatorConfig:
     """The estimator's settings, read from ``params.estimation`` (schema fields) or, for keys the
     model's schema does not know yet, from ``params.extras['estimation.<key>']``; else the default."""
@@ -225,6 +231,7 @@ class ContactEstimator:
         self._chi_m = np.zeros(6)           # chi_e(q_meas), Euler angles unwrapped (continuous)
         self._chi_init = False
         self.last_tick: Optional[int] = None   # catch_up_to: the tick of the last computed step
+        self.catch_up_max_gap = CATCH_UP_MAX_GAP
         self._Y = np.empty((NQ, self.n_h))
         self._tau_f = np.empty(NQ)
         self.F_e_hat = np.zeros(6)
@@ -265,11 +272,13 @@ class ContactEstimator:
         them). Advance the state-variable filters over them as if they had run: q and chi_e linear
         from the last computed sample to ``q_meas``, the regression target held (the actuators held
         the last command); no FTRLS update (no data). Without it the filters' time base slips by a
-        tick per missed tick. At most the last ``max_ticks`` ticks of a gap are filled. Call before
+        tick per missed tick. At most the last ``max_ticks`` ticks of a gap are filled. Nothing over
+        a gap longer than ``catch_up_max_gap`` ticks (default 50, as the DOb stage's: there the
+        plant's watchdog had replaced the held command by its failsafe). Call before
         ``step(q_meas, ...)``; returns the ticks advanced."""
         gap = int(gap)
         q1 = np.asarray(q_meas, dtype=float)
-        if gap <= 1 or not self._chi_init or q1.shape != (NQ,) or not np.isfinite(q1).all():
+        if gap <= 1 or gap > self.catch_up_max_gap or not self._chi_init or q1.shape != (NQ,) or not np.isfinite(q1).all():
             return 0
         u = self._u
         q0 = u[0:8].copy()

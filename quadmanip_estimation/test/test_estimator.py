@@ -306,3 +306,15 @@ def test_catch_up_to_fills_the_ticks_between_given_ticks():
     assert e.catch_up_to(1, q) == 0
     e.step(q, tau, tau)
     assert e.catch_up_to(4, q) == 2 and e.ticks == 4
+
+
+def test_catch_up_leaves_a_gap_longer_than_the_plants_command_timeout_alone():
+    from quadmanip_estimation.estimator import CATCH_UP_MAX_GAP
+    e = ContactEstimator(Params.load())
+    q = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, -1.0, 1.7])
+    tau = np.zeros(8)
+    e.step(q, tau, tau)
+    ticks = e.ticks
+    assert e.catch_up(q + 1e-3, CATCH_UP_MAX_GAP + 1) == 0 and e.ticks == ticks
+    assert e.catch_up(q + 1e-3, CATCH_UP_MAX_GAP) == CATCH_UP_MAX_GAP - 1
+    assert e.ticks == ticks + CATCH_UP_MAX_GAP - 1
