@@ -127,13 +127,13 @@ def markdown(r: dict[str, Any]) -> str:
              f"Engine, scenario '{r['scenario']}', {r['duration_s']:g} s per case; commit {r['commit']}. "
              + (f"Stalls of 150 ms every {LONG_STALL_EVERY_S:g} s from 8 s. " if r.get("long") else
               f"Stalls at {', '.join(f'{t:g}' for t in STALL_TIMES)} s. ") + f"Figures after {SETTLE_S:g} s.", "",
-             "| case | flew | max tilt (deg) | RMS EE error (mm) | uncomputed | failsafe trips / hover ticks |",
-             "|---|---|---|---|---|---|"]
+             "| case | stalls | flew | max tilt (deg) | RMS EE error (mm) | uncomputed | failsafe trips / hover ticks |",
+             "|---|---|---|---|---|---|---|"]
     for name, c in r["cases"].items():
         flew = "yes" if c["flew"] else f"**diverged at {c['diverged_at_s']:.2f} s** ({c['why']})"
         unc = f"{c['uncomputed_ticks']}" if c.get("uncomputed_ticks") is not None else "-"
         fs = f"{c['failsafe_trips']} / {c['failsafe_hover_ticks']}" if c.get("failsafe_trips") is not None else "-"
-        lines.append(f"| {name} | {flew} | {c['max_tilt_deg']} | {c['rms_ee_error_mm']} | {unc} | {fs} |")
+        lines.append(f"| {name} | {len(c.get('stalls', ()))} | {flew} | {c['max_tilt_deg']} | {c['rms_ee_error_mm']} | {unc} | {fs} |")
     return "\n".join(lines) + "\n"
 
 
@@ -165,6 +165,9 @@ def main(args) -> int:
         print(f"quadmanip rtstudy: --duration {args.duration}: must be > {SETTLE_S:g} s", file=sys.stderr)
         return 2
     grid = long_cases(args.duration) if args.long else [(n, e, False) for n, e in cases(args.duration)]
+    if not args.long and args.duration <= STALL_TIMES[0]:
+        print(f"quadmanip rtstudy: note: the stalls start at {STALL_TIMES[0]:g} s; a {args.duration:g} s run "
+              "has none (column 'stalls')", file=sys.stderr)
     r: dict[str, Any] = {"date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "commit": _commit(),
                          "scenario": args.scenario, "duration_s": args.duration, "long": bool(args.long),
                          "machine": {"nproc": os.cpu_count(), "platform": platform.platform()},

@@ -88,7 +88,7 @@ def test_rtstudy_reports_a_flight_and_a_loss_of_control(monkeypatch):
     assert not lost["flew"] and lost["why"].startswith("tilt") and lost["diverged_at_s"] < 5.5
     md = rtstudy.markdown({"date": "d", "scenario": "paper", "duration_s": 5.5, "commit": "c",
                            "cases": {"a": ok, "b": lost}})
-    assert "| a | yes |" in md and "**diverged at" in md
+    assert "| a | 0 | yes |" in md and "**diverged at" in md
 
 
 def test_rtstudy_grid_measures_each_effect_alone_and_combined():
@@ -133,4 +133,6 @@ def test_rtstudy_long_grid_pairs_each_seed_capped_and_not():
     assert len(eff.stalls) == len(np.arange(8.0, 299.0, rtstudy.LONG_STALL_EVERY_S))
     assert all(d == 0.15 for _, d in eff.stalls) and max(t for t, _ in eff.stalls) < 299.0
     out = rtstudy.fly(5.5, RealtimeEffects(stalls=((1.0, 0.1),)), uncapped=True)
-    assert out["uncapped"] and out["flew"]
+    assert out["uncapped"] and out["flew"] and len(out["stalls"]) == 1
+    assert "| x | 1 | yes |" in rtstudy.markdown({"date": "d", "scenario": "paper", "duration_s": 5.5,
+                                                  "commit": "c", "cases": {"x": out}})
