@@ -75,7 +75,8 @@ def machine_info() -> dict[str, Any]:
             "platform": platform.platform(), "rmw": os.environ.get("RMW_IMPLEMENTATION"), **versions}
 
 
-def _git_commit() -> str | None:
+def git_commit() -> str | None:
+    """The short commit of the working directory's checkout (+dirty), or None outside git."""
     try:
         r = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5)
         if r.returncode != 0:
@@ -529,7 +530,7 @@ def run_bench(quick: bool = False, deploys=DEPLOY_ORDER, engine_duration: float 
     sc_ros = load(scenario_name, [f"duration={ros_duration}"])
     result: dict[str, Any] = {
         "schema": SCHEMA, "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "quick": quick, "git": _git_commit(), "machine": machine_info(),
+        "quick": quick, "git": git_commit(), "machine": machine_info(),
         "scenario": {"name": sc_engine.name, "seed": sc_engine.seed, "engine_duration_s": engine_duration,
                      "ros_duration_s": ros_duration, "realtime_duration_s": realtime_duration,
                      "soak_duration_s": soak_duration, "soak_clock": soak_clock if soak_duration else None},

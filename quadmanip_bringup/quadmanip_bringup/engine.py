@@ -240,10 +240,10 @@ class Engine:
                 status_ticks[u_status] = status_ticks.get(u_status, 0) + 1
             # 5. FTRLS
             est_alive = dob_alive and not is_down("estimator", k)
-            if not computed:
-                F = F_prev      # nothing new: the impedance stage uses the last estimate it received
             if computed:
                 F = est.step(q_meas, tau, tau_dis) if est_alive else None
+            else:
+                F = F_prev      # nothing new: the impedance stage uses the last estimate it received
             if rec:
                 tr = plant.truth()
                 self._rec("clock", convert.clock(m["clock"], ns), ns)

@@ -20,7 +20,6 @@ import math
 import os
 import pathlib
 import platform
-import subprocess
 import sys
 import time
 from datetime import datetime, timezone
@@ -28,11 +27,10 @@ from typing import Any
 
 import numpy as np
 
+from .bench import RESULTS_DIR, git_commit
 from .engine import Engine, RealtimeEffects
 from .scenario import ScenarioError, load
 
-#: as the bench: the project root the ./quadmanip entry exports
-RESULTS_DIR = pathlib.Path(os.environ.get("QUADMANIP_ROOT", ".")) / "bench" / "results"
 TILT_LOST_DEG = 80.0
 SETTLE_S = 5.0
 #: the computed share of ticks and the latency p50 and p99 [ms] measured in the realtime soaks of session 5
@@ -137,14 +135,6 @@ def markdown(r: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=pathlib.Path(__file__).parent, timeout=10).stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
 def add_parser(sub) -> None:
     p = sub.add_parser("rtstudy", help="realtime effects (delay, uncomputed ticks, stalls) on the engine: "
                                        "what the loop tolerates", description=__doc__,
@@ -168,7 +158,7 @@ def main(args) -> int:
     if not args.long and args.duration <= STALL_TIMES[0]:
         print(f"quadmanip rtstudy: note: the stalls start at {STALL_TIMES[0]:g} s; a {args.duration:g} s run "
               "has none (column 'stalls')", file=sys.stderr)
-    r: dict[str, Any] = {"date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "commit": _commit(),
+    r: dict[str, Any] = {"date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "commit": git_commit() or "unknown",
                          "scenario": args.scenario, "duration_s": args.duration, "long": bool(args.long),
                          "machine": {"nproc": os.cpu_count(), "platform": platform.platform()},
                          "cases": {}}
