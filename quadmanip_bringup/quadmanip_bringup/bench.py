@@ -368,6 +368,21 @@ def _plant_loop_wall(logdir: pathlib.Path) -> float | None:
     return t1 - t0 if t0 is not None and t1 is not None else None
 
 
+def missing_ranges(present, ticks: int, limit: int = 20) -> list[list[int]]:
+    """The ticks of 0 .. ticks-1 not in ``present`` as inclusive ranges [first, last], the first ``limit``."""
+    out: list[list[int]] = []
+    expect = 0
+    for k in sorted(k for k in present if 0 <= k < ticks):
+        if k > expect:
+            out.append([expect, k - 1])
+            if len(out) >= limit:
+                return out
+        expect = k + 1
+    if expect < ticks:
+        out.append([expect, ticks - 1])
+    return out[:limit]
+
+
 def bag_hops(bag: pathlib.Path, dt_ns: int, realtime: bool, ticks: int | None = None) -> dict[str, Any]:
     """Per-hop latency [µs] from the bag: each message's tick from its header stamp (k dt: every loop
     message starts with a std_msgs/Header or a builtin Time, read from the CDR bytes at offset 4), its
@@ -401,6 +416,11 @@ def bag_hops(bag: pathlib.Path, dt_ns: int, realtime: bool, ticks: int | None = 
     out: dict[str, Any] = {"hops_us": hops}
     if ticks is not None:   # distinct ticks of the run (0 .. ticks-1) in the bag, per topic
         out["ticks_in_bag"] = {t: sum(1 for k in v if 0 <= k < ticks) for t, v in pub.items()}
+        # where the plant's topics (one message every tick, either clock) have holes: at the start, the
+        # end or in the run tell apart discovery, the final drain and a lag (issue 10)
+        from .runner import PLANT_PUBLISHED
+        out["plant_ticks_missing"] = {t.full(): missing_ranges(pub.get(t.full(), {}), ticks)
+                                      for t in PLANT_PUBLISHED}
     if realtime:
         out["recorder_receive_us"] = {t: _qstats(v) for t, v in recv.items()}
     return out
@@ -479,6 +499,11 @@ def ros_run(scenario, deploy: str, workdir: pathlib.Path, record: bool = True, v
         received = rec.get("received") or {}
         written = rec.get("written") or {}
         d["recorder_received"] = received
+        # what DDS told the recorder it will never have (message_lost events), and glibc's heap early
+        # in the run and at its end (issue 10: what the recorder's growth is)
+        d["recorder_dds_lost"] = rec.get("dds_lost")
+        if rec.get("malloc"):
+            d["recorder_malloc"] = rec["malloc"]
         d["recorder_missing"] = {t: ticks - n for t, n in received.items() if t != "/diagnostics" and n < ticks}
         d["published_minus_written"] = {t: published.get(t, 0) - int(written.get(t, 0)) for t in written
                                         if t != "/diagnostics"}
@@ -510,6 +535,7 @@ def _loss_and_hops(d: dict[str, Any], bag: pathlib.Path, scenario, clock: str, h
         return
     from .runner import RECORDED
     inbag = h.pop("ticks_in_bag")
+    d["recorder_missing_ticks"] = {t: r for t, r in h.pop("plant_ticks_missing").items() if r}
     recorded = {t.full() for t in RECORDED} - {"/diagnostics"}   # a topic absent from the bag counts too
     d["recorder_lost"] = {t: min(published.get(t, 0), ticks) - inbag.get(t, 0) for t in sorted(recorded)}
     d["recorder_lost_total"] = int(sum(d["recorder_lost"].values()))

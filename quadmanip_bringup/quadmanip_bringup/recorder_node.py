@@ -20,8 +20,14 @@ Run: ``python -m quadmanip_bringup.recorder_node --ros-args -p output:=DIR -p to
   runner passes its tick count -- until every topic but /diagnostics has that many, at most 8 s, not
   after a second signal: a sample whose first delivery failed only comes with the reliable protocol's
   repair), writes it, closes the bag (metadata.yaml) and prints one line
-  ``RECORDER_SUMMARY {"bag": ..., "received": {...}, "written": {...}}`` for the runner to compare
-  with what was published. Exit status 0; 2 for an invalid parameter; 1 if writing failed.
+  ``RECORDER_SUMMARY {"bag": ..., "received": {...}, "written": {...}, "dds_lost": {...}}`` for the
+  runner to compare with what was published. Exit status 0; 2 for an invalid parameter; 1 if writing
+  failed. ``expect_topics`` (default: every recorded topic but /diagnostics) names the topics that
+  ``expect_count`` applies to: in realtime only the plant's topics carry one message per tick, and the
+  runner names those.
+- Loss seen by DDS: each subscription counts its ``message_lost`` events (samples that the reader
+  knows were sent and will never have: a gap the reliable protocol could not repair, because the
+  writer's keep-last history had dropped them). ``dds_lost`` in the summary, per topic.
 - Priority: ``writer_nice`` (0-19) lowers the priority of the recorder's Python thread (taking,
   writing) and not of its DDS threads, so that behind a busy control loop the samples still move
   from the publishers into the reader queues (``qos_depth``) while the writing waits.
@@ -30,6 +36,10 @@ Run: ``python -m quadmanip_bringup.recorder_node --ros-args -p output:=DIR -p to
   realtime it runs at nice 10 behind the control loop), its list of pending messages and the DDS
   reader histories grow with the lag; glibc keeps the freed heap, so without the trim the resident
   size records the worst lag so far and creeps over a long run (docs/performance.md, "Soak").
+- Allocator: ``malloc_stats_after`` seconds (wall clock) after ready, when the stop is asked for
+  (before the drain) and at the end, the recorder takes :func:`quadmanip_bringup.mallocstats.snapshot`
+  (glibc's bytes in use, free and per arena); ``malloc`` in the summary holds ``first``, ``stop``,
+  ``end`` and ``difference`` = stop - first (issue 10: what the soak's growth is made of).
 - Memory probe (diagnosis of the soak, issue 10): ``QUADMANIP_TRACEMALLOC=S`` starts ``tracemalloc``,
   takes a snapshot S seconds after the recorder is ready and one at the end, and prints
   ``RECORDER_TRACEMALLOC {...}`` with the traced totals and the 15 allocation sites that grew most
@@ -48,6 +58,7 @@ from typing import Any
 
 import rclpy
 from rclpy.clock import Clock
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import Executor, SingleThreadedExecutor
@@ -126,6 +137,8 @@ class Recorder(Node):
         self.declare_parameter("summary_path", "", ro)
         self.declare_parameter("take_batch", 64, ro)
         self.declare_parameter("expect_count", 0, ro)
+        self.declare_parameter("expect_topics", Parameter.Type.STRING_ARRAY, ro)
+        self.declare_parameter("malloc_stats_after", 60.0, ro)
         self.declare_parameter("heap_trim_period", 1.0, ro)
         self.declare_parameter("writer_nice", 0, ro)
 
@@ -141,6 +154,11 @@ class Recorder(Node):
         self.take_batch = self._int("take_batch", 1, 100_000)
         self.expect_count = self._int("expect_count", 0, 1 << 62)
         self.writer_nice = self._int("writer_nice", 0, 19)
+        try:
+            self.expect_topics = [str(t) for t in self.get_parameter("expect_topics").value]
+        except ParameterUninitializedException:
+            self.expect_topics = []
+        self.malloc_stats_after = self._float("malloc_stats_after", 0.0, 86400.0)
         trim_period = self._float("heap_trim_period", 0.0, 3600.0)
         self._trim = HeapTrim(trim_period) if trim_period > 0 else None
         compression = self.get_parameter("compression").value
@@ -159,6 +177,11 @@ class Recorder(Node):
             seen.add(name)
         for _, type_name in topics:
             message_class(type_name)  # refuse an unknown type before the bag exists
+        self.expect_topics = [self.resolve_topic_name(t) for t in self.expect_topics]
+        unknown = sorted(set(self.expect_topics) - {self.resolve_topic_name(n) for n, _ in topics})
+        if unknown and topics:
+            raise RecorderConfigError(f"parameter 'expect_topics': {unknown} are not among the recorded "
+                                      "'topics'")
 
         self.qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
                               reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
@@ -170,6 +193,9 @@ class Recorder(Node):
         except BagError as exc:
             raise RecorderConfigError(f"parameter 'output' = {output!r}: {exc}") from None
         self.received: dict[str, int] = {}
+        self.dds_lost: dict[str, int] = {}
+        self.malloc_first: dict[str, Any] | None = None
+        self.malloc_stop: dict[str, Any] | None = None
         self._pending: list[tuple[str, bytes, int, int]] = []
         self._topic_subs: dict[str, Any] = {}
         self._topic_cls: dict[str, type] = {}
@@ -185,6 +211,14 @@ class Recorder(Node):
         self.create_timer(0.05, self._on_timer)
         if self._discover:
             self._discover_topics()
+        if self.malloc_stats_after > 0:
+            once: list[Any] = []
+
+            def first_malloc_snapshot() -> None:
+                once[0].cancel()
+                from . import mallocstats
+                self.malloc_first = mallocstats.snapshot()
+            once.append(self.create_timer(self.malloc_stats_after, first_malloc_snapshot, clock=Clock()))
 
     # -- parameters
 
@@ -206,6 +240,7 @@ class Recorder(Node):
         cls = message_class(type_name)
         self.writer.add_topic(name, type_name, offered_yaml)
         self.received[name] = 0
+        self.dds_lost[name] = 0
         clock = self.get_clock()
         pending = self._pending
         received = self.received
@@ -230,7 +265,15 @@ class Recorder(Node):
                         n += 1
             received[topic] += n
 
-        sub = self.create_subscription(cls, name, on_message, qos, raw=True)
+        dds_lost = self.dds_lost
+
+        def on_lost(info: Any, topic: str = name) -> None:
+            # the cumulative count: events that come between two executor turns are merged, and their
+            # total_count_change is not always the sum of the merged ones
+            dds_lost[topic] = max(dds_lost[topic], int(info.total_count))
+
+        sub = self.create_subscription(cls, name, on_message, qos, raw=True,
+                                       event_callbacks=SubscriptionEventCallbacks(message_lost=on_lost))
         self._topic_subs[name] = sub
         self._topic_cls[name] = cls
         self.get_logger().info(f"recording {name} [{type_name}]")
@@ -304,6 +347,12 @@ class Recorder(Node):
         """Messages received per topic."""
         return dict(self.received)
 
+    def note_stop(self) -> None:
+        """The allocator when the stop was asked for, before the drain's burst (``malloc.stop``)."""
+        if self.malloc_stats_after > 0 and self.malloc_first is not None:
+            from . import mallocstats
+            self.malloc_stop = mallocstats.snapshot()
+
     def close(self) -> dict[str, Any]:
         """Write what is pending, finalise the bag and return the summary."""
         try:
@@ -312,7 +361,15 @@ class Recorder(Node):
             self.failed = str(exc)
         self.writer.close()
         summary = {"bag": str(self.writer.directory), "received": self.counts(),
-                   "written": self.writer.counts(), "failed": self.failed}
+                   "written": self.writer.counts(), "dds_lost": dict(self.dds_lost), "failed": self.failed}
+        if self.malloc_stats_after > 0:
+            from . import mallocstats
+            end = mallocstats.snapshot()
+            last = self.malloc_stop or end
+            summary["malloc"] = {"after_s": self.malloc_stats_after, "first": self.malloc_first,
+                                 "stop": self.malloc_stop, "end": end,
+                                 "difference": (mallocstats.difference(self.malloc_first, last)
+                                                if self.malloc_first and last else None)}
         if self._trim is not None:
             summary["heap_trim"] = {"calls": self._trim.calls, "seconds": round(self._trim.seconds, 6)}
         if self.summary_path:
@@ -324,18 +381,21 @@ def drain(executor: Executor, recorder: Recorder, idle_s: float = 0.2, limit_s: 
           expect_limit_s: float = 8.0, abort=lambda: False) -> None:
     """Take what DDS still holds for the recorder: spin until nothing arrived for ``idle_s``.
 
-    With ``expect_count`` (a lockstep run: the runner knows every 1 kHz topic carries that many
-    messages), also until each recorded topic but /diagnostics has that many, for at most
+    With ``expect_count`` (the runner knows that many messages were published: in lockstep on every
+    1 kHz topic, in realtime on the plant's), also until each topic of ``expect_topics`` (default:
+    every recorded topic but /diagnostics) has that many, for at most
     ``expect_limit_s`` and unless ``abort()`` (a second signal: an interrupted run, whose topics will not
     be complete): a sample whose first delivery failed only comes with the reliable protocol's repair,
     after the writer's next heartbeat, which can be later than ``idle_s``."""
     start = last_change = time.monotonic()
     total = sum(recorder.received.values())
 
+    expected = recorder.expect_topics or [t for t in recorder.received if t != "/diagnostics"]
+
     def short() -> bool:
         n = recorder.expect_count
         return bool(n) and not abort() and time.monotonic() - start < expect_limit_s and any(
-            c < n for t, c in recorder.received.items() if t != "/diagnostics")
+            recorder.received.get(t, 0) < n for t in expected)
 
     while (time.monotonic() - last_change < idle_s and time.monotonic() - start < limit_s) or short():
         executor.spin_once(timeout_sec=0.02)
@@ -516,6 +576,7 @@ def main(argv: list[str] | None = None) -> int:
             # these raw subscriptions whose callback takes the message info, and its spin() never
             # returns to Python for signals.
             spin_until_stopped(executor, recorder, stop)
+            recorder.note_stop()
             drain(executor, recorder, abort=lambda: stop.get("count", 0) > 1)
         finally:
             summary = recorder.close()

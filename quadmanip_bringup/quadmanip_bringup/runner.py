@@ -30,6 +30,8 @@ DEPLOYMENTS = {
 }
 RECORDED = (T.CLOCK, T.MEASUREMENT, T.GROUND_TRUTH, T.CONTACT_WRENCH_TRUE, T.REFERENCE, T.JOINT_ACCEL_CMD,
             T.ACTUATOR_CMD, T.DOB_OUTPUT, T.CONTACT_WRENCH_ESTIMATE, T.ENVIRONMENT_ESTIMATE, T.DIAGNOSTICS)
+#: what the plant publishes once per tick in either clock mode
+PLANT_PUBLISHED = (T.CLOCK, T.MEASUREMENT, T.GROUND_TRUTH, T.CONTACT_WRENCH_TRUE)
 #: the recorder's keep-last depth per topic in realtime: 10 s at 1 kHz
 REALTIME_RECORDER_DEPTH = 10_000
 # subscribers of sim/measurement: impedance, dob, ftrls, reference, recorder
@@ -207,6 +209,12 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
                        "-p", f"output:={out}", "-p", "topics:=[" + ",".join(f"'{t}'" for t in rec_topics) + "]"]
             if clock == "lockstep" and not kill:   # every 1 kHz topic carries one message per tick: drain until then
                 rec_cmd += ["-p", f"expect_count:={scenario.ticks}"]
+            elif not kill:
+                # realtime: the plant publishes each of its topics once per tick, the controllers skip
+                # ticks; a recorder lagging at nice 10 may still be taking when told to stop, and
+                # "nothing new for 0.2 s" can come from a stall of the machine, not from the end
+                rec_cmd += ["-p", f"expect_count:={scenario.ticks}", "-p", "expect_topics:=["
+                            + ",".join(f"'{t.full()}'" for t in PLANT_PUBLISHED) + "]"]
             # realtime: the recorder is off the control path; a lower CPU priority lets the plant and the
             # controllers run first when the cores are short, and its reader queues absorb the wait:
             # REALTIME_RECORDER_DEPTH messages per topic (1000, one second, lost ~490 per plant topic in

@@ -90,7 +90,18 @@ def test_bag_hops_from_stamps_and_source_timestamps(tmp_path):
     assert h["hops_us"]["sensor to actuator: measurement -> actuator_cmd"]["n"] == 100
     assert h["hops_us"]["plant: actuator_cmd k -> measurement k+1"]["n"] == 99
     assert h["recorder_receive_us"][meas]["p50"] == 50.0
-    assert bench.bag_hops(tmp_path / "bag", dt, realtime=False, ticks=90)["ticks_in_bag"] == {meas: 90, acc: 90, u: 90}
+    h = bench.bag_hops(tmp_path / "bag", dt, realtime=False, ticks=90)
+    assert h["ticks_in_bag"] == {meas: 90, acc: 90, u: 90}
+    # the plant's topics: measurement is complete; /clock and the others are not in this bag at all
+    assert h["plant_ticks_missing"][meas] == [] and h["plant_ticks_missing"]["/clock"] == [[0, 89]]
+
+
+def test_missing_ranges():
+    assert bench.missing_ranges({}, 0) == []
+    assert bench.missing_ranges(range(10), 10) == []
+    assert bench.missing_ranges([0, 1, 5, 6, 9, 12, -1], 10) == [[2, 4], [7, 8]]
+    assert bench.missing_ranges([3], 5) == [[0, 2], [4, 4]]
+    assert bench.missing_ranges(range(0, 100, 2), 100, limit=3) == [[1, 1], [3, 3], [5, 5]]
 
 
 def test_realtime_stats_counters():

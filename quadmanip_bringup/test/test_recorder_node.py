@@ -170,6 +170,22 @@ def topic_params() -> str:
     return "topics:=[" + ", ".join(f"'{n}:{t}'" for n, t in TOPICS.items()) + "]"
 
 
+def first_ticks(bag: Path) -> dict[str, int]:
+    """The tick of the first message of each topic in the bag (the one publish_ticks gave it)."""
+    from geometry_msgs.msg import WrenchStamped
+    from rosgraph_msgs.msg import Clock
+
+    from quadmanip_msgs.msg import Measurement
+    tick = {"/clock": lambda m: (m.clock.sec * 10**9 + m.clock.nanosec) // 1_000_000,
+            "/qm/measurement": lambda m: m.tick, "/qm/wrench": lambda m: int(m.wrench.force.z)}
+    classes = {"/qm/measurement": Measurement, "/qm/wrench": WrenchStamped, "/clock": Clock}
+    first: dict[str, int] = {}
+    for m in BagReader(bag).messages():
+        if m.topic not in first:
+            first[m.topic] = tick[m.topic](deserialize_message(m.data, classes[m.topic]))
+    return first
+
+
 def measurement_ticks(bag: Path) -> list[int]:
     from quadmanip_msgs.msg import Measurement
     return [deserialize_message(m.data, Measurement).tick
@@ -249,6 +265,7 @@ def test_invalid_parameters_are_refused(tmp_path, domain, recorders):
         (["topics:=['/a:quadmanip_msgs/msg/NoSuch']"], "not importable"),
         (["qos_depth:=0"], "parameter 'qos_depth' = 0"),
         (["compression:=brotli"], "parameter 'compression'"),
+        ([topic_params(), "expect_topics:=['/not/recorded']"], "parameter 'expect_topics'"),
     ]:
         rec = Recorder(env, f"output:={tmp_path / 'x'}", *params)
         recorders.append(rec)
@@ -278,3 +295,116 @@ def test_recorder_discovers_topics_when_none_are_listed(tmp_path, domain, record
     # discovered topics store the publishers' offers as the graph reports them; DDS does not
     # propagate history/depth, so those read "unknown"/0, as in bags of ros2 bag record
     assert "reliability: reliable" in offered and "durability: volatile" in offered
+
+
+class _Arrivals:
+    """A stand-in executor for :func:`drain`: each spin_once delivers the next step's messages,
+    taking 0.5 s of (fake) time when ``pause_at`` is reached, as a stalled machine would."""
+
+    def __init__(self, recorder, steps: list[dict[str, int]], clock: list[float], pause_at: int):
+        self.recorder, self.steps, self.clock, self.pause_at, self.calls = recorder, steps, clock, pause_at, 0
+
+    def spin_once(self, timeout_sec: float) -> None:
+        self.clock[0] += 0.5 if self.calls == self.pause_at else timeout_sec
+        if self.calls < len(self.steps):
+            for t, n in self.steps[self.calls].items():
+                self.recorder.received[t] += n
+        self.calls += 1
+
+
+def _fake_drain(monkeypatch, expect_topics: list[str], pause_at: int = 3):
+    from types import SimpleNamespace
+
+    from quadmanip_bringup import recorder_node
+    clock = [0.0]
+    monkeypatch.setattr(recorder_node.time, "monotonic", lambda: clock[0])
+    rec = SimpleNamespace(received={"/clock": 0, "/m": 0, "/ctl": 0, "/diagnostics": 0},
+                          expect_count=10, expect_topics=expect_topics)
+    # the plant's topics reach 10 only after a pause longer than idle_s; the controller's never do
+    steps = [{"/clock": 2, "/m": 2, "/ctl": 1}] * 3 + [{"/clock": 4, "/m": 4}]
+    ex = _Arrivals(rec, steps, clock, pause_at)
+    recorder_node.drain(ex, rec, idle_s=0.2, expect_limit_s=8.0)
+    return rec, clock[0]
+
+
+def test_drain_waits_for_the_expected_topics_only(monkeypatch):
+    rec, t = _fake_drain(monkeypatch, ["/clock", "/m"])
+    # a pause of 0.5 s (> idle_s) did not end the drain: /clock and /m were short of expect_count
+    assert rec.received["/clock"] == rec.received["/m"] == 10
+    assert t < 1.0, "it waited for /ctl, which is not expected to be complete"
+
+
+def test_drain_without_expect_topics_waits_for_every_topic_but_diagnostics(monkeypatch):
+    rec, t = _fake_drain(monkeypatch, [])
+    assert rec.received["/clock"] == 10 and rec.received["/ctl"] == 3
+    assert 8.0 <= t < 8.2, "every topic but /diagnostics is expected: /ctl keeps it waiting to the limit"
+
+
+def test_recorder_counts_the_samples_dds_reports_lost(tmp_path, domain, recorders, publisher_node):
+    """Publishers with a keep-last 1 history and the recorder process stopped for 2 s: what the
+    reliable protocol cannot repair DDS reports as lost, and received + lost is what was published
+    (each topic, exactly: the counter misses no event)."""
+    from geometry_msgs.msg import WrenchStamped
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+
+    from quadmanip_msgs.msg import Measurement
+
+    bag = tmp_path / "lossy"
+    # reader queues deep enough for the burst that comes when the process resumes: with the default
+    # 1000, ~45 samples per 1 kHz topic were overwritten in the keep-last reader history before the
+    # recorder took them, which DDS does not report (the runner's published-vs-written count does)
+    rec = Recorder(domain.env(), f"output:={bag}", topic_params(), "qos_depth:=10000")
+    recorders.append(rec)
+    rec.wait_ready()
+    qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+    classes = {"/qm/measurement": Measurement, "/qm/wrench": WrenchStamped, "/clock": Clock}
+    pubs = {name: publisher_node.create_publisher(cls, name, qos) for name, cls in classes.items()}
+    wait_matched(pubs, rec)
+    ticks = 4000
+
+    def stall() -> None:
+        time.sleep(0.5)
+        os.killpg(rec.proc.pid, signal.SIGSTOP)
+        time.sleep(2.0)
+        os.killpg(rec.proc.pid, signal.SIGCONT)
+
+    staller = threading.Thread(target=stall)
+    staller.start()
+    try:
+        publish_ticks(pubs, ticks)
+    finally:
+        staller.join()
+        os.killpg(rec.proc.pid, signal.SIGCONT)
+    time.sleep(1.0)
+    assert rec.signal(signal.SIGINT) == 0, rec.output()
+    summary = rec.summary()
+    lost, received = summary["dds_lost"], summary["received"]
+    assert sum(lost.values()) > 0, f"the stall lost nothing: the test did not exercise the counter {summary}"
+    assert summary["written"] == received
+    # A volatile reader expects the samples from the first one it gets on: with a keep-last 1 writer
+    # the few published while the recorder's side of the match was still being discovered (the
+    # writer had matched it) are not in its history and not lost either. From there on, each topic:
+    first = first_ticks(bag)
+    for topic, n in expected(ticks).items():
+        published_since = n - (first[topic] + 1) // 2 if topic == "/qm/wrench" else n - first[topic]
+        assert received[topic] + lost[topic] == published_since, (topic, first, summary)
+
+
+def test_summary_has_the_allocator_early_and_at_the_end(tmp_path, domain, recorders, publisher_node):
+    from quadmanip_bringup import mallocstats
+    if not mallocstats.available():
+        pytest.skip("not glibc")
+    bag = tmp_path / "malloc"
+    rec = Recorder(domain.env(), f"output:={bag}", topic_params(), "malloc_stats_after:=0.1")
+    recorders.append(rec)
+    rec.wait_ready()
+    pubs = make_publishers(publisher_node)
+    wait_matched(pubs, rec)
+    publish_ticks(pubs, 300)
+    assert rec.signal(signal.SIGINT) == 0, rec.output()
+    m = rec.summary()["malloc"]
+    assert m["after_s"] == 0.1
+    for snap in (m["first"], m["stop"], m["end"]):
+        assert snap["arenas"] >= 1 and snap["in_use_kB"] > 0 and snap["heap_kB"] == sum(snap["arena_kB"])
+    assert m["difference"]["in_use_kB"] == m["stop"]["in_use_kB"] - m["first"]["in_use_kB"]

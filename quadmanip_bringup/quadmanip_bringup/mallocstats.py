@@ -1,0 +1,108 @@
+"""What glibc's allocator holds, in use and free, per arena: the diagnosis of the recorder's growth.
+
+Why (issue 10): a realtime soak grew the recorder's anonymous memory by 3-5 MB in a step after
+~380 s, while Python's own allocations (tracemalloc) did not grow and the DDS reader queues were
+reserved in full at start. The resident size alone cannot tell apart
+
+- memory in use (a leak, or a buffer that grew and stays: ``in_use_kB`` grows),
+- memory freed but kept by glibc (fragmentation, a raised mmap threshold: ``free_kB`` grows), and
+- a new arena, which a thread gets when it finds the others locked (``arenas`` grows).
+
+:func:`snapshot` reads all three from glibc (``mallinfo2`` for the totals, ``malloc_info`` for the
+arenas) in a few milliseconds, so the recorder takes one early in a run and one at its end and
+prints both in its summary. Outside glibc (or before 2.33, no ``mallinfo2``) it returns None.
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+import re
+import tempfile
+from typing import Any
+
+
+class _Mallinfo2(ctypes.Structure):
+    # glibc >= 2.33, malloc.h: every field a size_t
+    _fields_ = [(name, ctypes.c_size_t) for name in
+                ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks",
+                 "uordblks", "fordblks", "keepcost")]
+
+
+def _libc() -> Any | None:
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc.mallinfo2.restype = _Mallinfo2
+        libc.malloc_info.argtypes = [ctypes.c_int, ctypes.c_void_p]
+        libc.malloc_info.restype = ctypes.c_int
+        libc.fopen.argtypes = [ctypes.c_char_p, ctypes.c_char_p]
+        libc.fopen.restype = ctypes.c_void_p
+        libc.fclose.argtypes = [ctypes.c_void_p]
+        return libc
+    except (OSError, AttributeError):
+        return None
+
+
+_LIBC = _libc()
+_HEAP = re.compile(r'<heap nr="(\d+)">')
+_SYSTEM_CURRENT = re.compile(r'<system type="current" size="(\d+)"/>')
+
+
+def available() -> bool:
+    """True where glibc's ``mallinfo2`` and ``malloc_info`` exist."""
+    return _LIBC is not None
+
+
+def malloc_info_xml() -> str:
+    """glibc's ``malloc_info`` document (every arena, its free chunks by size and its system bytes)."""
+    if _LIBC is None:
+        raise OSError("glibc's malloc_info is not available")
+    fd, path = tempfile.mkstemp(prefix="quadmanip-malloc-info-", suffix=".xml")
+    os.close(fd)
+    try:
+        fp = _LIBC.fopen(path.encode(), b"w")
+        if not fp:
+            raise OSError(f"fopen({path}) failed")
+        try:
+            if _LIBC.malloc_info(0, fp) != 0:
+                raise OSError("malloc_info failed")
+        finally:
+            _LIBC.fclose(fp)
+        with open(path, encoding="utf-8") as f:
+            return f.read()
+    finally:
+        os.unlink(path)
+
+
+def arena_bytes(xml: str) -> list[int]:
+    """The bytes each arena has from the system (``<system type="current">`` of each ``<heap>``), in
+    arena order; the document's last ``system current`` (the total) is not included."""
+    out = []
+    for block in xml.split("</heap>")[:-1]:
+        m = _SYSTEM_CURRENT.search(block[block.rfind("<heap nr="):])
+        out.append(int(m.group(1)) if m else 0)
+    return out
+
+
+def snapshot() -> dict[str, Any] | None:
+    """The allocator's state now, kB: ``heap_kB`` (from the system, every arena, sbrk/mmap'd heaps),
+    ``in_use_kB`` (allocated chunks), ``free_kB`` (free chunks kept), ``mmap_kB`` (chunks mmap'd
+    one by one, above the mmap threshold), ``releasable_kB`` (free top of the main heap), ``arenas``
+    and ``arena_kB`` (each arena's system bytes). None outside glibc."""
+    if _LIBC is None:
+        return None
+    mi = _LIBC.mallinfo2()
+    xml = malloc_info_xml()
+    per_arena = arena_bytes(xml)
+    return {"heap_kB": mi.arena // 1024, "in_use_kB": mi.uordblks // 1024, "free_kB": mi.fordblks // 1024,
+            "mmap_kB": mi.hblkhd // 1024, "mmap_chunks": mi.hblks, "releasable_kB": mi.keepcost // 1024,
+            "free_chunks": mi.ordblks, "arenas": len(_HEAP.findall(xml)),
+            "arena_kB": [b // 1024 for b in per_arena]}
+
+
+def difference(first: dict[str, Any], last: dict[str, Any]) -> dict[str, Any]:
+    """``last - first`` for every scalar field; arenas that exist only in ``last`` count from 0."""
+    out: dict[str, Any] = {k: last[k] - first[k] for k in last if isinstance(last[k], int)}
+    a, b = first["arena_kB"], last["arena_kB"]
+    out["arena_kB"] = [b[i] - (a[i] if i < len(a) else 0) for i in range(len(b))]
+    return out
