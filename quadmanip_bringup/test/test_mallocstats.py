@@ -51,3 +51,30 @@ def test_arena_bytes_reads_each_heap_and_not_the_total():
            '<heap nr="1">\n<sizes>\n</sizes>\n<system type="current" size="4096"/>\n</heap>\n'
            '<total type="fast" count="0" size="0"/>\n<system type="current" size="139264"/>\n</malloc>\n')
     assert mallocstats.arena_bytes(xml) == [135168, 4096]
+
+
+def test_pymalloc_arenas_grow_with_small_objects_and_malloc_does_not_see_them():
+    first = mallocstats.snapshot()
+    held = [object() for _ in range(300_000)]     # 16 B each: pymalloc's mmap'd arenas, not glibc's heap
+    now = mallocstats.snapshot()
+    diff = mallocstats.difference(first, now)
+    assert diff["pymalloc"]["allocated_blocks_kB"] >= 300_000 * 16 // 1024 - 200, diff
+    assert diff["pymalloc"]["arenas"] >= 3, diff
+    assert diff["in_use_kB"] < 1024, "glibc's in-use bytes do not include pymalloc's arenas"
+    assert diff["process"]["anon_mmap"] >= 3 * 1024, "the arenas are unnamed anonymous mappings"
+    assert now["process"]["rss_anon"] >= now["process"]["heap"] + now["process"]["anon_mmap"] - 64
+    del held
+
+
+def test_parse_debugmallocstats_takes_the_arenas_total_not_the_arena_maps():
+    text = ("Small block threshold = 512, in 32 size classes.\n"
+            "# arenas allocated total           =                    3\n"
+            "# arenas highwater mark            =                    5\n"
+            "# arenas allocated current         =                    3\n"
+            "# bytes in allocated blocks        =            2,115,376\n"
+            "# bytes in available blocks        =              243,568\n"
+            "Total                              =            3,145,728\n"
+            "# bytes lost to arena map bot      =              131,072\n"
+            "Total                              =              655,360\n")
+    assert mallocstats.parse_debugmallocstats(text) == {
+        "arenas_highwater": 5, "arenas": 3, "allocated_blocks_kB": 2065, "free_blocks_kB": 237, "total_kB": 3072}
