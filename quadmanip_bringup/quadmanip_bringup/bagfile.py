@@ -13,6 +13,11 @@ Crash safety: messages are buffered in a chunk that is written out (and handed t
 exceeds ``chunk_size`` bytes, spans ``chunk_duration_ns`` of log time, or has been open for
 ``chunk_wall_s`` seconds of wall time. A SIGKILL loses the open chunk at most; :func:`repair` turns
 what is left into a complete bag again.
+
+Memory: an MCAP file ends with one chunk index per chunk, so a writer keeps them until it closes.
+The ``mcap`` library keeps each as a Python object (~1.3 kB with ten channels), and at 2-3 chunks a
+second that was the recorder's whole growth over a 10-minute soak (~2 MB; issue 10). The writer
+here keeps them as the bytes of their summary records instead (~0.2 kB each: :class:`_PackedRecords`).
 """
 from __future__ import annotations
 
@@ -31,6 +36,7 @@ from mcap.exceptions import EndOfFile
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.data_stream import RecordBuilder
 from mcap.writer import CompressionType, IndexType
 from mcap.writer import Writer as _McapWriter
 
@@ -51,6 +57,54 @@ _COMPRESSION = {"zstd": CompressionType.ZSTD, "none": CompressionType.NONE, "lz4
 
 class BagError(Exception):
     """A bag that cannot be written, read or repaired: the message says which file and why."""
+
+
+class _PackedRecords:
+    """A stand-in for the list in which ``mcap.writer.Writer`` collects its chunk indexes until
+    ``finish()``: each record is serialised when it is appended, and ``finish()``'s loop, which only
+    calls ``write(builder)`` on each item, writes the same bytes. The summary is byte for byte the
+    library's own (test_bagfile.py)."""
+
+    ATTRIBUTE = "_Writer__chunk_indices"   # mcap 1.x: a list, appended to and iterated, nothing else
+
+    def __init__(self) -> None:
+        self._data = bytearray()
+        self._count = 0
+
+    @classmethod
+    def install(cls, writer: _McapWriter) -> "_PackedRecords | None":
+        """Replace the writer's list (empty, before the first chunk); None if this mcap version keeps
+        them differently, which leaves the writer as it is."""
+        current = getattr(writer, cls.ATTRIBUTE, None)
+        if not isinstance(current, list) or current:
+            return None
+        packed = cls()
+        setattr(writer, cls.ATTRIBUTE, packed)
+        return packed
+
+    def append(self, record: Any) -> None:
+        builder = RecordBuilder()
+        record.write(builder)
+        self._data += builder.end()
+        self._count += 1
+
+    def __len__(self) -> int:
+        return self._count
+
+    @property
+    def nbytes(self) -> int:
+        return len(self._data)
+
+    def __iter__(self) -> Iterator["_PackedRecords._Raw"]:
+        if self._count:
+            yield self._Raw(bytes(self._data))
+
+    class _Raw:
+        def __init__(self, data: bytes) -> None:
+            self.data = data
+
+        def write(self, builder: RecordBuilder) -> None:
+            builder.write(self.data)
 
 
 # ---------------------------------------------------------------------------------------------- QoS
@@ -272,11 +326,14 @@ class BagWriter:
         ``write`` and ``flush_due``; None disables it.
     :param compression: chunk compression, ``'zstd'`` or ``'none'`` (``'lz4'`` also works).
     :param custom_data: string key/values for metadata.yaml ``custom_data``.
+    :param pack_indexes: keep the chunk indexes as record bytes (:class:`_PackedRecords`); False
+        keeps the ``mcap`` library's objects (the same file; for the test that compares them).
     """
 
     def __init__(self, directory: str | os.PathLike[str], *, chunk_size: int = 1024 * 1024,
                  chunk_duration_ns: int = 500_000_000, chunk_wall_s: float | None = 0.5,
-                 compression: str = "zstd", custom_data: Mapping[str, str] | None = None):
+                 compression: str = "zstd", custom_data: Mapping[str, str] | None = None,
+                 pack_indexes: bool = True):
         if compression not in _COMPRESSION:
             raise BagError(f"compression {compression!r} is not one of {sorted(_COMPRESSION)}")
         if chunk_size <= 0 or chunk_duration_ns <= 0 or (chunk_wall_s is not None and chunk_wall_s <= 0):
@@ -306,6 +363,7 @@ class BagWriter:
             raise BagError(f"cannot create {self.path}: {exc}") from None
         self._mcap = _McapWriter(self._stream, chunk_size=2**62, compression=_COMPRESSION[compression],
                                  index_types=IndexType.ALL, enable_crcs=True)
+        self._chunk_indexes = _PackedRecords.install(self._mcap) if pack_indexes else None
         self._mcap.start(profile=PROFILE, library=LIBRARY)
         self._write_rosbag2_record()
         self._mcap.flush()

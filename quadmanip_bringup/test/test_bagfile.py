@@ -22,6 +22,7 @@ from rosgraph_msgs.msg import Clock
 
 from quadmanip_bringup.bagfile import (
     BagError,
+    _PackedRecords,
     BagReader,
     BagWriter,
     QosProfile,
@@ -443,3 +444,69 @@ def test_repair_keeps_custom_data_of_the_stored_metadata(tmp_path: Path):
     report = repair(bag)
     assert report.rewritten == []
     assert yaml.safe_load((bag / "metadata.yaml").read_text()) == yaml.safe_load((tmp_path / "before.yaml").read_text())
+
+
+def _write_chunks(directory: Path, ticks: int, **kwargs) -> BagWriter:
+    """Ten 1 kHz topics of 3 kB messages, chunked by size (1 MB: every ~35 ticks); returned open."""
+    w = BagWriter(directory, chunk_wall_s=None, **kwargs)
+    names = [f"/t{i}" for i in range(10)]
+    for n in names:
+        w.add_topic(n, "std_msgs/msg/String")
+    payload = bytes(range(256)) * 12
+    for k in range(ticks):
+        for n in names:
+            w.write(n, payload, k * 1_000_000, k * 1_000_000 + 7)
+    return w
+
+
+def test_packed_chunk_indexes_write_the_same_file(tmp_path: Path):
+    packed = _write_chunks(tmp_path / "a" / "bag", 3000)
+    plain = _write_chunks(tmp_path / "b" / "bag", 3000, pack_indexes=False)
+    assert packed._chunk_indexes is not None and plain._chunk_indexes is None
+    packed.close()
+    plain.close()
+    n = len(packed._chunk_indexes)
+    assert n >= 50, "the bag should span many chunks"
+    assert (tmp_path / "a" / "bag" / "bag_0.mcap").read_bytes() == (tmp_path / "b" / "bag" / "bag_0.mcap").read_bytes()
+    with open(tmp_path / "a" / "bag" / "bag_0.mcap", "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert len(summary.chunk_indexes) == n == summary.statistics.chunk_count
+
+
+def test_packed_chunk_indexes_keep_the_writers_memory_per_chunk_small(tmp_path: Path):
+    """What a long recording costs per chunk until the writer closes (issue 10's soak growth)."""
+    import tracemalloc
+
+    def per_chunk(pack: bool, name: str) -> float:
+        w = _write_chunks(tmp_path / name, 100, pack_indexes=pack)
+        names = list(w.topics)
+        payload = bytes(3000)
+        w.flush()
+        tracemalloc.start()
+        try:
+            c0, a = w._mcap._Writer__statistics.chunk_count, tracemalloc.get_traced_memory()[0]
+            for k in range(100, 12_100):
+                for n in names:
+                    w.write(n, payload, k * 1_000_000)
+            w.flush()
+            c1, b = w._mcap._Writer__statistics.chunk_count, tracemalloc.get_traced_memory()[0]
+        finally:
+            tracemalloc.stop()
+            w.close()
+        return (b - a) / (c1 - c0)
+
+    packed, plain = per_chunk(True, "p"), per_chunk(False, "q")
+    print(f"\nwriter memory per chunk: packed {packed:.0f} B, mcap's objects {plain:.0f} B")
+    # ~200 B of record bytes per chunk (plus the open chunk's message index, ~20 kB spread over
+    # ~340 chunks here); the library's objects took ~1.3 kB per chunk
+    assert packed < 0.3 * plain
+    assert packed < 400
+
+
+def test_packing_leaves_an_unknown_writer_alone():
+    class Other:
+        _Writer__chunk_indices = ("not", "a", "list")
+    assert _PackedRecords.install(Other()) is None
+    class Used:
+        _Writer__chunk_indices = [object()]
+    assert _PackedRecords.install(Used()) is None
