@@ -466,6 +466,16 @@ def ros_run(scenario, deploy: str, workdir: pathlib.Path, record: bool = True, v
             # what was published up to then against what the bag holds
             failed["published"] = _published(out / "logs")
             _loss_and_hops(failed, out, scenario, clock, hops=False)
+            summaries = [v for _, v in _log_lines(out / "logs", "RECORDER_SUMMARY")]
+            if summaries:
+                failed.update(_recorder_figures(summaries[-1]))
+        keep = os.environ.get("QUADMANIP_BENCH_KEEP_FAILED")
+        if keep and out.is_dir():
+            # a failed run's bag and logs, for the analysis of why it failed (e.g. a divergence)
+            dest = pathlib.Path(keep) / f"{out.name}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}"
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            shutil.move(str(out), str(dest))
+            failed["kept"] = str(dest)
         shutil.rmtree(out, ignore_errors=True)
         return failed
     finally:
@@ -499,17 +509,22 @@ def ros_run(scenario, deploy: str, workdir: pathlib.Path, record: bool = True, v
         received = rec.get("received") or {}
         written = rec.get("written") or {}
         d["recorder_received"] = received
-        # what DDS told the recorder it will never have (message_lost events), and glibc's heap early
-        # in the run and at its end (issue 10: what the recorder's growth is)
-        d["recorder_dds_lost"] = rec.get("dds_lost")
-        if rec.get("malloc"):
-            d["recorder_malloc"] = rec["malloc"]
+        d.update(_recorder_figures(rec))
         d["recorder_missing"] = {t: ticks - n for t, n in received.items() if t != "/diagnostics" and n < ticks}
         d["published_minus_written"] = {t: published.get(t, 0) - int(written.get(t, 0)) for t in written
                                         if t != "/diagnostics"}
         _loss_and_hops(d, out, scenario, clock, hops)
     shutil.rmtree(out, ignore_errors=True)
     return d
+
+
+def _recorder_figures(summary: dict[str, Any]) -> dict[str, Any]:
+    """From the recorder's summary: what DDS told it it will never have (``message_lost`` events) and
+    its allocator early in the run and at the stop (issue 10: what the recorder's growth is)."""
+    out: dict[str, Any] = {"recorder_dds_lost": summary.get("dds_lost")}
+    if summary.get("malloc"):
+        out["recorder_malloc"] = summary["malloc"]
+    return out
 
 
 def _published(logs: pathlib.Path) -> dict[str, int]:

@@ -67,6 +67,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
+from . import mallocstats
 from .bagfile import BagError, BagWriter, Duration, QosProfile, qos_yaml
 from .definitions import DefinitionError, full_type_name
 
@@ -212,13 +213,8 @@ class Recorder(Node):
         if self._discover:
             self._discover_topics()
         if self.malloc_stats_after > 0:
-            once: list[Any] = []
-
-            def first_malloc_snapshot() -> None:
-                once[0].cancel()
-                from . import mallocstats
-                self.malloc_first = mallocstats.snapshot()
-            once.append(self.create_timer(self.malloc_stats_after, first_malloc_snapshot, clock=Clock()))
+            self._malloc_timer = self.create_timer(self.malloc_stats_after, self._first_malloc_snapshot,
+                                                   clock=Clock())
 
     # -- parameters
 
@@ -347,10 +343,13 @@ class Recorder(Node):
         """Messages received per topic."""
         return dict(self.received)
 
+    def _first_malloc_snapshot(self) -> None:
+        self._malloc_timer.cancel()
+        self.malloc_first = mallocstats.snapshot()
+
     def note_stop(self) -> None:
         """The allocator when the stop was asked for, before the drain's burst (``malloc.stop``)."""
         if self.malloc_stats_after > 0 and self.malloc_first is not None:
-            from . import mallocstats
             self.malloc_stop = mallocstats.snapshot()
 
     def close(self) -> dict[str, Any]:
@@ -363,7 +362,6 @@ class Recorder(Node):
         summary = {"bag": str(self.writer.directory), "received": self.counts(),
                    "written": self.writer.counts(), "dds_lost": dict(self.dds_lost), "failed": self.failed}
         if self.malloc_stats_after > 0:
-            from . import mallocstats
             end = mallocstats.snapshot()
             last = self.malloc_stop or end
             summary["malloc"] = {"after_s": self.malloc_stats_after, "first": self.malloc_first,
