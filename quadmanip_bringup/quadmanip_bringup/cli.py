@@ -30,6 +30,23 @@ def main(argv: list[str] | None = None) -> int:
     from .replay import add_compare_parser  # dispatched through args.func
     add_compare_parser(sub)
     args = parser.parse_args(argv)
+    import signal
+    # SIGTERM as SIGINT: an exception, so that every finally clause runs and a command that started
+    # node processes (bench, the runner under it) stops them instead of leaving them orphaned.
+    # `run` installs its own handlers for its duration.
+    previous = signal.signal(signal.SIGTERM, run_cmd._on_sigterm)
+    try:
+        return _dispatch(args)
+    except KeyboardInterrupt as exc:
+        term = isinstance(exc, run_cmd._Terminated)
+        print(f"\nquadmanip {args.command}: interrupted by {'SIGTERM' if term else 'SIGINT'}; "
+              "the processes it started were stopped", file=sys.stderr)
+        return 143 if term else 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "bag":
         return bag_command(args)
     if args.command == "report":

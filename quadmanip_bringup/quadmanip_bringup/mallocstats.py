@@ -171,6 +171,13 @@ def process_memory() -> dict[str, int]:
     return out
 
 
+def mallinfo2_arena_bytes() -> int:
+    """glibc's ``mallinfo2().arena``: bytes from the system in every arena (not mmap'd chunks)."""
+    if _LIBC is None:
+        raise OSError("glibc's mallinfo2 is not available")
+    return int(_LIBC.mallinfo2().arena)
+
+
 def snapshot() -> dict[str, Any] | None:
     """The allocator's state now, kB: ``heap_kB`` (from the system, every arena, sbrk/mmap'd heaps),
     ``in_use_kB`` (allocated chunks), ``free_kB`` (free chunks kept), ``mmap_kB`` (chunks mmap'd
@@ -181,7 +188,9 @@ def snapshot() -> dict[str, Any] | None:
     mi = _LIBC.mallinfo2()
     xml = malloc_info_xml()
     per_arena = arena_bytes(xml)
-    return {"heap_kB": mi.arena // 1024, "in_use_kB": mi.uordblks // 1024, "free_kB": mi.fordblks // 1024,
+    # heap_kB from the same malloc_info document as arena_kB: mallinfo2 is a second call, and in a
+    # process whose other threads allocate (DDS) the two would not add up
+    return {"heap_kB": sum(per_arena) // 1024, "in_use_kB": mi.uordblks // 1024, "free_kB": mi.fordblks // 1024,
             "mmap_kB": mi.hblkhd // 1024, "mmap_chunks": mi.hblks, "releasable_kB": mi.keepcost // 1024,
             "free_chunks": mi.ordblks, "arenas": len(_HEAP.findall(xml)),
             "arena_kB": [b // 1024 for b in per_arena],

@@ -18,6 +18,7 @@ def test_in_use_grows_by_what_is_held_and_the_total_is_the_sum_of_the_arenas():
     assert 28_000 <= diff["in_use_kB"] <= 34_000, diff
     for snap in (first, now):
         assert snap["heap_kB"] == sum(snap["arena_kB"])      # system bytes are whole pages
+        assert snap["in_use_kB"] + snap["free_kB"] <= snap["heap_kB"] + snap["mmap_kB"] + 1
         assert snap["arenas"] == len(snap["arena_kB"]) >= 1
     del held
     after = mallocstats.snapshot()
@@ -43,6 +44,11 @@ def test_threads_allocating_at_once_are_counted_in_every_arena():
     assert diff["in_use_kB"] >= 35_000, diff
     assert len(diff["arena_kB"]) == now["arenas"] >= first["arenas"]
     assert sum(diff["arena_kB"]) == diff["heap_kB"]
+
+
+def test_the_arenas_of_malloc_info_add_up_to_mallinfo2():
+    """One thread allocating: glibc's two reports agree, so arena_bytes reads the right elements."""
+    assert sum(mallocstats.arena_bytes(mallocstats.malloc_info_xml())) == mallocstats.mallinfo2_arena_bytes()
 
 
 def test_arena_bytes_reads_each_heap_and_not_the_total():

@@ -406,5 +406,6 @@ def test_summary_has_the_allocator_early_and_at_the_end(tmp_path, domain, record
     m = rec.summary()["malloc"]
     assert m["after_s"] == 0.1
     for snap in (m["first"], m["stop"], m["end"]):
-        assert snap["arenas"] >= 1 and snap["in_use_kB"] > 0 and snap["heap_kB"] == sum(snap["arena_kB"])
+        assert snap["arenas"] == len(snap["arena_kB"]) >= 1 and snap["in_use_kB"] > 0
+        assert snap["pymalloc"]["arenas"] >= 1 and snap["process"]["rss_anon"] > 0
     assert m["difference"]["in_use_kB"] == m["stop"]["in_use_kB"] - m["first"]["in_use_kB"]

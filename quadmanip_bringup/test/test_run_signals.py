@@ -91,3 +91,36 @@ def test_signal_finalises_the_bag(tmp_path, engine, sig):
     assert per_topic["/quadmanip/sim/measurement"] >= int(SIM_BEFORE_SIGNAL * 1000)
     # every node process the runner started (their command lines name files in the bag directory) is gone
     assert not _processes_naming(str(out)), "node processes left running"
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_to_the_bench_stops_the_nodes_it_started(tmp_path, sig):
+    """The bench runs the graph through the runner; a signal must reach its clean-up (before SIGTERM
+    was handled, the node processes of the soak outlived the bench)."""
+    env = {**os.environ, "TMPDIR": str(tmp_path)}   # the bench's work directory, named by every node
+    cmd = [sys.executable, "-m", "quadmanip_bringup.cli", "bench", "--no-lockstep", "--no-realtime",
+           "--no-engine", "--soak", "120", "--out", str(tmp_path / "results")]
+    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env,
+                         start_new_session=True)
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(p.stderr), daemon=True).start()
+    try:
+        deadline = time.monotonic() + 120
+        while len(_processes_naming(str(tmp_path))) < 3:   # recorder, plant, controllers
+            assert p.poll() is None, "".join(lines[-30:])
+            assert time.monotonic() < deadline, "the bench started no nodes:\n" + "".join(lines[-30:])
+            time.sleep(0.2)
+        p.send_signal(sig)
+        rc = p.wait(timeout=90)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    assert rc == 128 + int(sig), "".join(lines[-30:])
+    deadline = time.monotonic() + 10
+    while _processes_naming(str(tmp_path)) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    left = _processes_naming(str(tmp_path))
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    assert not left, "node processes outlived the bench"
