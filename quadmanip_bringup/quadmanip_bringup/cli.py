@@ -34,11 +34,11 @@ def main(argv: list[str] | None = None) -> int:
     # SIGTERM as SIGINT: an exception, so that every finally clause runs and a command that started
     # node processes (bench, the runner under it) stops them instead of leaving them orphaned.
     # `run` installs its own handlers for its duration.
-    previous = signal.signal(signal.SIGTERM, run_cmd._on_sigterm)
+    previous = signal.signal(signal.SIGTERM, run_cmd.raise_on_sigterm)
     try:
         return _dispatch(args)
     except KeyboardInterrupt as exc:
-        term = isinstance(exc, run_cmd._Terminated)
+        term = isinstance(exc, run_cmd.Terminated)
         print(f"\nquadmanip {args.command}: interrupted by {'SIGTERM' if term else 'SIGINT'}; "
               "the processes it started were stopped", file=sys.stderr)
         return 143 if term else 130

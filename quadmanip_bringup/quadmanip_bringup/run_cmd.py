@@ -46,7 +46,7 @@ def _progress_engine(k: int, n: int, wall: float) -> None:
     import signal
 
     if _stop_request[0] is not None:   # a safe point: the tick's messages are all written
-        raise _Terminated("SIGTERM") if _stop_request[0] == signal.SIGTERM else KeyboardInterrupt()
+        raise Terminated("SIGTERM") if _stop_request[0] == signal.SIGTERM else KeyboardInterrupt()
     """One updating line on a terminal; a line every 5 s of wall time in a log."""
     sim = k / 1000.0
     text = f"  sim {sim:7.2f} s / {n / 1000.0:.1f} s   real-time factor {sim / max(wall, 1e-9):5.2f}x"
@@ -57,12 +57,12 @@ def _progress_engine(k: int, n: int, wall: float) -> None:
         print(text, file=sys.stderr, flush=True)
 
 
-class _Terminated(KeyboardInterrupt):
+class Terminated(KeyboardInterrupt):
     """SIGTERM, raised like SIGINT's KeyboardInterrupt so that every finally clause runs."""
 
 
-def _on_sigterm(signum, _frame):
-    raise _Terminated("SIGTERM")
+def raise_on_sigterm(signum, _frame):
+    raise Terminated("SIGTERM")
 
 
 def run(args) -> int:
@@ -74,12 +74,12 @@ def run(args) -> int:
     # writes the bag in the loop, so there the signal is noted and acted on between two ticks
     deferred = getattr(args, "engine", "ros") == "inprocess"
     _stop_request[0] = None
-    previous = signal.signal(signal.SIGTERM, _on_signal_deferred if deferred else _on_sigterm)
+    previous = signal.signal(signal.SIGTERM, _on_signal_deferred if deferred else raise_on_sigterm)
     previous_int = signal.signal(signal.SIGINT, _on_signal_deferred) if deferred else None
     try:
         return _run(args)
     except KeyboardInterrupt as exc:
-        term = isinstance(exc, _Terminated)
+        term = isinstance(exc, Terminated)
         print(f"\nquadmanip run: interrupted by {'SIGTERM' if term else 'SIGINT'}; the nodes were stopped and "
               "the bag finalised (partial)", file=sys.stderr)
         return 143 if term else 130
