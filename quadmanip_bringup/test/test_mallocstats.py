@@ -59,17 +59,32 @@ def test_arena_bytes_reads_each_heap_and_not_the_total():
     assert mallocstats.arena_bytes(xml) == [135168, 4096]
 
 
-def test_pymalloc_arenas_grow_with_small_objects_and_malloc_does_not_see_them():
+def test_small_objects_are_pymalloc_blocks_that_glibc_does_not_see():
     first = mallocstats.snapshot()
     held = [object() for _ in range(300_000)]     # 16 B each: pymalloc's mmap'd arenas, not glibc's heap
     now = mallocstats.snapshot()
     diff = mallocstats.difference(first, now)
-    assert diff["pymalloc"]["allocated_blocks_kB"] >= 300_000 * 16 // 1024 - 200, diff
-    assert diff["pymalloc"]["arenas"] >= 3, diff
-    assert diff["in_use_kB"] < 1024, "glibc's in-use bytes do not include pymalloc's arenas"
-    assert diff["process"]["anon_mmap"] >= 3 * 1024, "the arenas are unnamed anonymous mappings"
-    assert now["process"]["rss_anon"] >= now["process"]["heap"] + now["process"]["anon_mmap"] - 64
+    objects_kB = 300_000 * 16 // 1024
+    assert diff["pymalloc"]["allocated_blocks_kB"] >= objects_kB - 200, diff
+    # glibc holds the list's pointer array (8 B per item), not the objects; new pymalloc arenas or
+    # free blocks of old ones (a process that freed objects before) hold those
+    assert diff["in_use_kB"] < objects_kB, diff
     del held
+
+
+def test_process_memory_finds_an_anonymous_mapping():
+    import mmap
+    first = mallocstats.process_memory()
+    size = 20 * 1024 * 1024
+    m = mmap.mmap(-1, size, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)   # as malloc and pymalloc map
+    try:
+        m.write(b"x" * size)                        # touched: resident
+        now = mallocstats.process_memory()
+    finally:
+        m.close()
+    assert now["anon_mmap"] - first["anon_mmap"] >= 19 * 1024, (first, now)
+    assert now["anon_mappings"] >= first["anon_mappings"]
+    assert now["rss_anon"] >= now["heap"] + now["anon_mmap"] - 64
 
 
 def test_parse_debugmallocstats_takes_the_arenas_total_not_the_arena_maps():

@@ -48,6 +48,23 @@ def _processes_naming(text: str) -> list[int]:
     return pids
 
 
+def _signal_when(p: subprocess.Popen, lines: list[str], ready, never: str, sig: int, within_s: float) -> int:
+    """Send ``sig`` to ``p`` once ``ready()``; its exit code. The process group is killed if it is
+    still there at the end (a failed test leaves nothing running)."""
+    try:
+        deadline = time.monotonic() + within_s
+        while not ready():
+            assert p.poll() is None, "".join(lines[-30:])
+            assert time.monotonic() < deadline, f"{never}:\n" + "".join(lines[-30:])
+            time.sleep(0.2)
+        p.send_signal(sig)
+        return p.wait(timeout=90)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
 def _sim_reached(lines: list[str]) -> float:
     found = [float(m.group(1)) for ln in lines for m in [re.search(r"sim\s+([0-9.]+) s /", ln)] if m]
     return max(found, default=0.0)
@@ -58,18 +75,7 @@ def _sim_reached(lines: list[str]) -> float:
 def test_signal_finalises_the_bag(tmp_path, engine, sig):
     out = tmp_path / "bag"
     p, lines = _start(out, engine)
-    try:
-        deadline = time.monotonic() + 180
-        while _sim_reached(lines) < SIM_BEFORE_SIGNAL:
-            assert p.poll() is None, "".join(lines[-30:])
-            assert time.monotonic() < deadline, "no progress:\n" + "".join(lines[-30:])
-            time.sleep(0.2)
-        p.send_signal(sig)
-        rc = p.wait(timeout=90)
-    finally:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
+    rc = _signal_when(p, lines, lambda: _sim_reached(lines) >= SIM_BEFORE_SIGNAL, "no progress", sig, 180)
     assert rc == 128 + int(sig), "".join(lines[-30:])
     assert "bag finalised" in "".join(lines)
     assert (out / "metadata.yaml").is_file()
@@ -104,18 +110,8 @@ def test_a_signal_to_the_bench_stops_the_nodes_it_started(tmp_path, sig):
                          start_new_session=True)
     lines: list[str] = []
     threading.Thread(target=lambda: lines.extend(p.stderr), daemon=True).start()
-    try:
-        deadline = time.monotonic() + 120
-        while len(_processes_naming(str(tmp_path))) < 3:   # recorder, plant, controllers
-            assert p.poll() is None, "".join(lines[-30:])
-            assert time.monotonic() < deadline, "the bench started no nodes:\n" + "".join(lines[-30:])
-            time.sleep(0.2)
-        p.send_signal(sig)
-        rc = p.wait(timeout=90)
-    finally:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
+    rc = _signal_when(p, lines, lambda: len(_processes_naming(str(tmp_path))) >= 3,   # recorder, plant, controllers
+                      "the bench started no nodes", sig, 120)
     assert rc == 128 + int(sig), "".join(lines[-30:])
     deadline = time.monotonic() + 10
     while _processes_naming(str(tmp_path)) and time.monotonic() < deadline:
