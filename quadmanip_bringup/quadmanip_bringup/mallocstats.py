@@ -95,7 +95,8 @@ def arena_bytes(xml: str) -> list[int]:
 def pymalloc_stats() -> dict[str, int]:
     """Python's small-object allocator: ``arenas``, ``arenas_highwater``, ``allocated_blocks_kB``,
     ``free_blocks_kB`` and ``total_kB`` (its arenas' bytes), from ``sys._debugmallocstats``, which
-    writes to the C stderr: fd 2 goes to a temporary file for the call. {} if it is unavailable."""
+    writes to the C stderr: fd 2 goes to a temporary file for the call (what another thread writes to
+    stderr in those few milliseconds goes there too, and is dropped). {} if it is unavailable."""
     import sys
     fn = getattr(sys, "_debugmallocstats", None)
     if fn is None:
