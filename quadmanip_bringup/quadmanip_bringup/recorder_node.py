@@ -16,15 +16,14 @@ Run: ``python -m quadmanip_bringup.recorder_node --ros-args -p output:=DIR -p to
   take it kept 16 k msg/s without loss). A 20 Hz timer writes the list in one batch and lets the
   writer flush a chunk that has been open too long.
 - SIGINT/SIGTERM: the handlers complete a future the executor spins on; the node then takes what is
-  still queued in DDS (until nothing came for 0.2 s and, with ``expect_count`` > 0 -- the lockstep
-  runner passes its tick count -- until every topic but /diagnostics has that many, at most 8 s, not
+  still queued in DDS (until nothing came for 0.2 s and, with ``expect_count`` > 0 -- the runner
+  passes its tick count -- until every topic of ``expect_topics`` has that many, at most 8 s, not
   after a second signal: a sample whose first delivery failed only comes with the reliable protocol's
   repair), writes it, closes the bag (metadata.yaml) and prints one line
   ``RECORDER_SUMMARY {"bag": ..., "received": {...}, "written": {...}, "dds_lost": {...}}`` for the
   runner to compare with what was published. Exit status 0; 2 for an invalid parameter; 1 if writing
-  failed. ``expect_topics`` (default: every recorded topic but /diagnostics) names the topics that
-  ``expect_count`` applies to: in realtime only the plant's topics carry one message per tick, and the
-  runner names those.
+  failed. ``expect_topics`` defaults to every recorded topic but /diagnostics (lockstep: one message
+  per tick on each); in realtime only the plant's topics carry one per tick, and the runner names those.
 - Loss seen by DDS: each subscription counts its ``message_lost`` events (samples that the reader
   knows were sent and will never have: a gap the reliable protocol could not repair, because the
   writer's keep-last history had dropped them). ``dds_lost`` in the summary, per topic.
