@@ -107,6 +107,76 @@ class _PackedRecords:
             builder.write(self.data)
 
 
+class _FastMessages:
+    """``mcap.writer.Writer.add_message`` in one pass, for a chunked writer that never finalises a
+    chunk by itself (the :class:`BagWriter` decides when): the same Message record bytes, appended
+    to the open chunk's buffer with one ``struct.pack``, the same message index (kept flat, written
+    with one ``tobytes``) and the same statistics. The library's path builds a ``Message`` object, a
+    ``MessageIndex`` tuple and nine small writes per message (~20 µs, the recorder's largest Python
+    cost per message; docs/performance.md). The file is byte for byte the library's own
+    (test_bagfile.py)."""
+
+    _HEADER = struct.Struct("<BQHIQQ")      # opcode, record length, channel id, sequence, log, publish
+    _INDEX_HEADER = struct.Struct("<BQHI")  # opcode, record length, channel id, byte length of the pairs
+
+    def __init__(self, writer: _McapWriter) -> None:
+        self._stats = writer._Writer__statistics
+        self._chunk = writer._Writer__chunk_builder
+
+    @classmethod
+    def install(cls, writer: _McapWriter) -> "_FastMessages | None":
+        """None if this mcap version keeps its state differently (or this machine is big-endian):
+        the writer's own ``add_message`` is used then."""
+        import sys
+        chunk = getattr(writer, "_Writer__chunk_builder", None)
+        stats = getattr(writer, "_Writer__statistics", None)
+        buf = getattr(getattr(chunk, "record_writer", None), "_buffer", None)
+        if (sys.byteorder != "little" or chunk is None or stats is None or buf is None
+                or not hasattr(buf, "tell") or not isinstance(getattr(chunk, "message_indices", None), dict)
+                or not isinstance(getattr(stats, "channel_message_counts", None), dict)
+                or not all(hasattr(chunk, a) for a in ("num_messages", "message_start_time", "message_end_time"))
+                or not all(hasattr(stats, a) for a in ("message_count", "message_start_time", "message_end_time"))):
+            return None
+        return cls(writer)
+
+    def add(self, channel_id: int, log_time: int, data: bytes, publish_time: int) -> None:
+        st, ch = self._stats, self._chunk
+        if st.message_count == 0 or log_time < st.message_start_time:
+            st.message_start_time = log_time
+        if log_time > st.message_end_time:
+            st.message_end_time = log_time
+        st.channel_message_counts[channel_id] += 1
+        st.message_count += 1
+        if ch.num_messages == 0 or log_time < ch.message_start_time:
+            ch.message_start_time = log_time
+        if log_time > ch.message_end_time:
+            ch.message_end_time = log_time
+        buf = ch.record_writer._buffer           # a new BytesIO after each chunk
+        index = ch.message_indices.get(channel_id)
+        if index is None:
+            index = ch.message_indices[channel_id] = self._Index(channel_id)
+        index.flat.append(log_time)
+        index.flat.append(buf.tell())
+        ch.num_messages += 1
+        buf.write(self._HEADER.pack(0x05, 22 + len(data), channel_id, 0, log_time, publish_time))
+        buf.write(data)
+
+    class _Index:
+        """A chunk's MessageIndex of one channel: (log time, offset) pairs as one array of uint64."""
+
+        __slots__ = ("channel_id", "flat")
+
+        def __init__(self, channel_id: int) -> None:
+            import array
+            self.channel_id = channel_id
+            self.flat = array.array("Q")
+
+        def write(self, builder: RecordBuilder) -> None:
+            pairs = self.flat.tobytes()
+            builder.write(_FastMessages._INDEX_HEADER.pack(0x07, 6 + len(pairs), self.channel_id, len(pairs)))
+            builder.write(pairs)
+
+
 # ---------------------------------------------------------------------------------------------- QoS
 
 
@@ -328,12 +398,14 @@ class BagWriter:
     :param custom_data: string key/values for metadata.yaml ``custom_data``.
     :param pack_indexes: keep the chunk indexes as record bytes (:class:`_PackedRecords`); False
         keeps the ``mcap`` library's objects (the same file; for the test that compares them).
+    :param fast_messages: append messages with :class:`_FastMessages`; False uses the ``mcap``
+        library's ``add_message`` (the same file; for the test that compares them).
     """
 
     def __init__(self, directory: str | os.PathLike[str], *, chunk_size: int = 1024 * 1024,
                  chunk_duration_ns: int = 500_000_000, chunk_wall_s: float | None = 0.5,
                  compression: str = "zstd", custom_data: Mapping[str, str] | None = None,
-                 pack_indexes: bool = True):
+                 pack_indexes: bool = True, fast_messages: bool = True):
         if compression not in _COMPRESSION:
             raise BagError(f"compression {compression!r} is not one of {sorted(_COMPRESSION)}")
         if chunk_size <= 0 or chunk_duration_ns <= 0 or (chunk_wall_s is not None and chunk_wall_s <= 0):
@@ -364,6 +436,8 @@ class BagWriter:
         self._mcap = _McapWriter(self._stream, chunk_size=2**62, compression=_COMPRESSION[compression],
                                  index_types=IndexType.ALL, enable_crcs=True)
         self._chunk_indexes = _PackedRecords.install(self._mcap) if pack_indexes else None
+        self._fast = _FastMessages.install(self._mcap) if fast_messages else None
+        self._add_message = self._fast.add if self._fast is not None else self._mcap.add_message
         self._mcap.start(profile=PROFILE, library=LIBRARY)
         self._write_rosbag2_record()
         self._mcap.flush()
@@ -412,8 +486,8 @@ class BagWriter:
         if not self._chunk_bytes:
             self._chunk_opened = time.monotonic()
         payload = data if isinstance(data, bytes) else bytes(data)
-        self._mcap.add_message(channel_id, log_time_ns, payload,
-                               log_time_ns if publish_time_ns is None else publish_time_ns)
+        self._add_message(channel_id, log_time_ns, payload,
+                          log_time_ns if publish_time_ns is None else publish_time_ns)
         self._chunk_bytes += len(payload) + _MESSAGE_OVERHEAD
         self._chunk_min = min(self._chunk_min, log_time_ns)
         self._chunk_max = max(self._chunk_max, log_time_ns)

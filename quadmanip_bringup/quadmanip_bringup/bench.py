@@ -520,8 +520,9 @@ def ros_run(scenario, deploy: str, workdir: pathlib.Path, record: bool = True, v
 
 def _recorder_figures(summary: dict[str, Any]) -> dict[str, Any]:
     """From the recorder's summary: what DDS told it it will never have (``message_lost`` events) and
-    its allocator early in the run and at the stop (issue 10: what the recorder's growth is)."""
-    out: dict[str, Any] = {"recorder_dds_lost": summary.get("dds_lost")}
+    its allocator early in the run and at the stop (issue 10: what the recorder's growth is), and how
+    often its loop woke to take messages."""
+    out: dict[str, Any] = {"recorder_dds_lost": summary.get("dds_lost"), "recorder_wakeups": summary.get("wakeups")}
     if summary.get("malloc"):
         out["recorder_malloc"] = summary["malloc"]
     return out

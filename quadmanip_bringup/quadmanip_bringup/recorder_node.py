@@ -27,6 +27,11 @@ Run: ``python -m quadmanip_bringup.recorder_node --ros-args -p output:=DIR -p to
 - Loss seen by DDS: each subscription counts its ``message_lost`` events (samples that the reader
   knows were sent and will never have: a gap the reliable protocol could not repair, because the
   writer's keep-last history had dropped them). ``dds_lost`` in the summary, per topic.
+- Wake-ups: after each wake-up the loop takes what is ready and sleeps the rest of ``wake_period``
+  (default 5 ms; 0 = wake for every message), so messages are taken in batches. A wake-up costs more
+  CPU here than the takes (a VM exit, cold caches): 5 ms cut the recorder from 0.37 to 0.24 cores in a
+  realtime run (docs/performance.md, "Session 7"). ``qos_depth`` must hold four periods of a 1 kHz
+  topic.
 - Priority: ``writer_nice`` (0-19) lowers the priority of the recorder's Python thread (taking,
   writing) and not of its DDS threads, so that behind a busy control loop the samples still move
   from the publishers into the reader queues (``qos_depth``) while the writing waits.
@@ -48,6 +53,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import os
 import signal
 import sys
 import time
@@ -141,6 +147,7 @@ class Recorder(Node):
         self.declare_parameter("malloc_stats_after", 60.0, ro)
         self.declare_parameter("heap_trim_period", 1.0, ro)
         self.declare_parameter("writer_nice", 0, ro)
+        self.declare_parameter("wake_period", 0.005, ro)
 
         try:
             specs = list(self.get_parameter("topics").value)
@@ -154,6 +161,10 @@ class Recorder(Node):
         self.take_batch = self._int("take_batch", 1, 100_000)
         self.expect_count = self._int("expect_count", 0, 1 << 62)
         self.writer_nice = self._int("writer_nice", 0, 19)
+        self.wake_period = self._float("wake_period", 0.0, 0.1)
+        if self.wake_period * 1000.0 * 4 > depth:
+            raise RecorderConfigError(f"parameter 'wake_period' = {self.wake_period} s: 'qos_depth' = {depth} "
+                                      "cannot hold four wake periods of a 1 kHz topic")
         try:
             self.expect_topics = [str(t) for t in self.get_parameter("expect_topics").value]
         except ParameterUninitializedException:
@@ -194,6 +205,7 @@ class Recorder(Node):
             raise RecorderConfigError(f"parameter 'output' = {output!r}: {exc}") from None
         self.received: dict[str, int] = {}
         self.dds_lost: dict[str, int] = {}
+        self.wakeups = 0    # wake-ups of the writing loop that found messages (spin_until_stopped)
         self.malloc_first: dict[str, Any] | None = None
         self.malloc_stop: dict[str, Any] | None = None
         self._pending: list[tuple[str, bytes, int, int]] = []
@@ -277,15 +289,17 @@ class Recorder(Node):
         """Take up to ``take_batch`` messages queued for topic ``name`` straight from its subscription
         (raw CDR and message info, exactly what the callback records); returns how many."""
         sub, cls = self._topic_subs[name], self._topic_cls[name]
-        clock_now = self.get_clock().now
+        clock = self.get_clock()
         pending = self._pending
         n = 0
-        with sub.handle:
+        # the clock's own handle, as Clock.now() reads it, without building a Time per message
+        with sub.handle, clock.handle:
+            get_now = clock.handle.get_now
             while n < self.take_batch:
                 taken = sub.handle.take_message(cls, True)
                 if taken is None:
                     break
-                now = clock_now().nanoseconds
+                now = get_now().nanoseconds
                 pending.append((name, taken[0], now, taken[1].get("source_timestamp") or now))
                 n += 1
         self.received[name] += n
@@ -359,7 +373,8 @@ class Recorder(Node):
             self.failed = str(exc)
         self.writer.close()
         summary = {"bag": str(self.writer.directory), "received": self.counts(),
-                   "written": self.writer.counts(), "dds_lost": dict(self.dds_lost), "failed": self.failed}
+                   "written": self.writer.counts(), "dds_lost": dict(self.dds_lost), "wakeups": self.wakeups,
+                   "failed": self.failed}
         if self.malloc_stats_after > 0:
             end = mallocstats.snapshot()
             last = self.malloc_stop or end
@@ -423,6 +438,7 @@ def spin_until_stopped(executor: Executor, recorder: Recorder, stop: dict, perio
     from contextlib import ExitStack
 
     timeout_ns = int(period_s * 1e9)
+    wake_period = recorder.wake_period
     next_turn = 0.0
     while "signal" not in stop and recorder.failed is None:
         subs = [(name, sub) for name, sub in recorder._topic_subs.items() if sub is not None]
@@ -442,9 +458,15 @@ def spin_until_stopped(executor: Executor, recorder: Recorder, stop: dict, perio
                 wait_set.wait(timeout_ns)
                 ready = wait_set.get_ready_entities("subscription")
                 if ready:
+                    woke = time.monotonic()
+                    recorder.wakeups += 1
                     for name, sub in subs:
                         if sub.handle.pointer in ready:
                             recorder.take_queued(name)
+                    if wake_period:   # let the next messages gather in the reader queues
+                        rest = woke + wake_period - time.monotonic()
+                        if rest > 0:
+                            time.sleep(rest)
                 now = time.monotonic()
                 if now >= next_turn:
                     next_turn = now + period_s
@@ -497,7 +519,6 @@ class MemoryProbe:
 
     @classmethod
     def from_env(cls) -> "MemoryProbe | None":
-        import os
         raw = os.environ.get("QUADMANIP_TRACEMALLOC", "")
         if not raw:
             return None
@@ -557,7 +578,6 @@ def main(argv: list[str] | None = None) -> int:
         if recorder.writer_nice:
             # this thread only (Linux: a thread id in PRIO_PROCESS); the DDS threads, created with the
             # node, keep the process's priority and go on filling the reader queues
-            import os
             import threading
             os.setpriority(os.PRIO_PROCESS, threading.get_native_id(),
                            os.getpriority(os.PRIO_PROCESS, 0) + recorder.writer_nice)
@@ -572,7 +592,15 @@ def main(argv: list[str] | None = None) -> int:
             # rclpy.experimental.EventsExecutor is not used: its spin_once raises SystemError for
             # these raw subscriptions whose callback takes the message info, and its spin() never
             # returns to Python for signals.
+            profile_dir = os.environ.get("QUADMANIP_PROFILE")   # cProfile of the loop, as spin.py does
+            if profile_dir:
+                import cProfile
+                prof = cProfile.Profile()
+                prof.enable()
             spin_until_stopped(executor, recorder, stop)
+            if profile_dir:
+                prof.disable()
+                prof.dump_stats(os.path.join(profile_dir, f"recorder-{os.getpid()}.prof"))
             recorder.note_stop()
             drain(executor, recorder, abort=lambda: stop.get("count", 0) > 1)
         finally:

@@ -22,6 +22,7 @@ from rosgraph_msgs.msg import Clock
 
 from quadmanip_bringup.bagfile import (
     BagError,
+    _FastMessages,
     _PackedRecords,
     BagReader,
     BagWriter,
@@ -501,6 +502,45 @@ def test_packed_chunk_indexes_keep_the_writers_memory_per_chunk_small(tmp_path: 
     # ~340 chunks here); the library's objects took ~1.3 kB per chunk
     assert packed < 0.3 * plain
     assert packed < 400
+
+
+def test_fast_messages_write_the_same_file_as_the_mcap_library(tmp_path: Path):
+    """Messages out of log-time order, channels that skip chunks, empty and odd-sized payloads, chunks
+    cut by size, by log-time span and by hand: the one-pass path must give the library's bytes."""
+    import random
+
+    def bag(name: str, fast: bool) -> bytes:
+        rng = random.Random(7)
+        w = BagWriter(tmp_path / name / "bag", chunk_wall_s=None, chunk_size=64 * 1024,
+                      chunk_duration_ns=50_000_000, fast_messages=fast)
+        assert (w._fast is not None) == fast
+        names = [f"/t{i}" for i in range(5)]
+        for n in names:
+            w.add_topic(n, "std_msgs/msg/String")
+        for k in range(4000):
+            n = names[0] if k % 3 else rng.choice(names[1:] if k % 500 < 250 else names[1:2])
+            t = k * 1_000_000 + rng.randint(-3_000_000, 3_000_000) + 5_000_000
+            w.write(n, bytes(rng.randrange(256) for _ in range(rng.choice((0, 1, 7, 300)))), t,
+                    None if k % 2 else t + 11)
+            if k % 997 == 0:
+                w.flush()
+        w.close()
+        return (tmp_path / name / "bag" / "bag_0.mcap").read_bytes()
+
+    fast, plain = bag("fast", True), bag("plain", False)
+    assert fast == plain
+    with open(tmp_path / "fast" / "bag" / "bag_0.mcap", "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary.statistics.message_count == 4000
+        assert summary.statistics.chunk_count > 40
+        assert sum(1 for _ in reader.iter_messages()) == 4000
+
+
+def test_fast_messages_leave_an_unknown_writer_alone():
+    class Other:
+        pass
+    assert _FastMessages.install(Other()) is None
 
 
 def test_packing_leaves_an_unknown_writer_alone():

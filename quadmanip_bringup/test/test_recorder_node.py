@@ -217,6 +217,29 @@ def test_recorder_writes_exactly_what_was_published(tmp_path, domain, recorders,
     assert measurement_ticks(bag) == list(range(ticks))  # reliable: nothing lost, nothing reordered
 
 
+def test_recorder_takes_in_batches_one_wake_up_per_period(tmp_path, domain, recorders, publisher_node):
+    """With ``wake_period`` the loop sleeps between wake-ups: messages gather in the reader queues and
+    are taken together, and nothing is lost or reordered."""
+    bag = tmp_path / "batched"
+    rec = Recorder(domain.env(), f"output:={bag}", topic_params(), "wake_period:=0.02")
+    recorders.append(rec)
+    rec.wait_ready()
+    pubs = make_publishers(publisher_node)
+    wait_matched(pubs, rec)
+    ticks = 1500
+    t0 = time.monotonic()
+    publish_ticks(pubs, ticks)
+    time.sleep(0.3)
+    elapsed = time.monotonic() - t0
+    assert rec.signal(signal.SIGTERM) == 0, rec.output()
+    summary = rec.summary()
+    assert summary["written"] == expected(ticks)
+    assert measurement_ticks(bag) == list(range(ticks))
+    # 3750 messages; one wake-up per 20 ms at most while they came (plus the matching's few samples
+    # before t0: none are published then, so only the bound's +2 slack)
+    assert 1 <= summary["wakeups"] <= elapsed / 0.02 + 2, summary["wakeups"]
+
+
 def test_recorder_uses_sim_time_when_asked(tmp_path, domain, recorders, publisher_node):
     bag = tmp_path / "sim"
     rec = Recorder(domain.env(), f"output:={bag}", topic_params(), "use_sim_time:=true")
@@ -266,6 +289,8 @@ def test_invalid_parameters_are_refused(tmp_path, domain, recorders):
         (["qos_depth:=0"], "parameter 'qos_depth' = 0"),
         (["compression:=brotli"], "parameter 'compression'"),
         ([topic_params(), "expect_topics:=['/not/recorded']"], "parameter 'expect_topics'"),
+        (["qos_depth:=100", "wake_period:=0.05"], "parameter 'wake_period' = 0.05"),
+        (["wake_period:=0.5"], "parameter 'wake_period' = 0.5"),
     ]:
         rec = Recorder(env, f"output:={tmp_path / 'x'}", *params)
         recorders.append(rec)
