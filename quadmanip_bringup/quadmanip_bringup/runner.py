@@ -72,6 +72,13 @@ def recorder_env(env: dict[str, str], logdir: pathlib.Path, depth: int) -> tuple
     return {**env, PROFILES_ENV[0]: str(path)}, depth
 
 
+def recorder_wake_period() -> str | None:
+    """``QUADMANIP_RECORDER_WAKE_PERIOD`` (s) for the recorder's ``wake_period``, else None (its default:
+    5 ms; the bench's ``*_wake0`` variants measure 0 beside it)."""
+    env = os.environ.get("QUADMANIP_RECORDER_WAKE_PERIOD")
+    return env if env not in (None, "") else None
+
+
 def default_recorder_nice(clock: str) -> int:
     """The recorder's nice value: ``QUADMANIP_RECORDER_NICE``, else 10 in realtime (off the control
     path) and 0 in lockstep."""
@@ -227,6 +234,8 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
             # 1000 histories dropped samples before the recorder had them (30 /clock messages in 600 s).
             rec_nice = default_recorder_nice(clock) if recorder_nice is None else recorder_nice
             rec_cmd += ["-p", f"writer_nice:={rec_nice}"]
+            if recorder_wake_period() is not None:
+                rec_cmd += ["-p", f"wake_period:={float(recorder_wake_period())}"]
             rec_env, reserved = recorder_env(env, logdir, depth)
             rec = _start("recorder", rec_cmd, rec_env, logdir, cpus=plan.get("recorder"))
             procs.append(rec)
