@@ -341,7 +341,7 @@ class PlantNode(Node):
         steps the plant: the command answering tick k is due before the step k -> k+1."""
         self._rt.restart()
         self._poll.cancel()
-        self._rt_publish_tick()
+        self._publish_tick(self._rt)
         self._poll = self.create_timer(0.001, self._realtime_tick)
 
     def _realtime_tick(self) -> None:
@@ -367,22 +367,8 @@ class PlantNode(Node):
             print("REALTIME_STATS " + json.dumps(rt.summary(self.plant.tick)), flush=True)
             self._finish()
             return
-        self._rt_publish_tick()
+        self._publish_tick(self._rt)
         rt.compute(time.perf_counter_ns() - t0)
-
-    def _rt_publish_tick(self) -> None:
-        """As :meth:`_publish_tick`, the measurement first (it starts the control chain), its wall
-        time noted for the sensor-to-actuator latency."""
-        p = self.plant
-        k = p.tick
-        ns = k * self.dt_ns
-        m = convert.measurement(self._m_meas, k, ns, p.measure())
-        self._rt.published(k)
-        self.pub_meas.publish(m)
-        tr = p.truth()
-        self.pub_clock.publish(convert.clock(self._m_clock, ns))
-        self.pub_truth.publish(convert.ground_truth(self._m_truth, k, ns, tr))
-        self.pub_wrench.publish(convert.wrench(self._m_wrench, ns, tr.F_e))
 
     def _advance(self, u) -> None:
         if self.clock_mode == "realtime":             # the command watchdog of the realtime loop
@@ -426,13 +412,20 @@ class PlantNode(Node):
             else:
                 self._stopper.stop("scenario complete", 0)
 
-    def _publish_tick(self) -> None:
+    def _publish_tick(self, rt: "RealtimeStats | None" = None) -> None:
+        """Publish tick k: the measurement first (it starts the control chain; the controllers read no
+        clock, their ticks and stamps come in the messages), then /clock, ground truth and the true
+        contact wrench, which only the recorder and the analysts read. ``rt``: note the measurement's
+        wall time for the sensor-to-actuator latency (realtime)."""
         p = self.plant
         k = p.tick
         ns = k * self.dt_ns
-        tr = p.truth()
+        m = convert.measurement(self._m_meas, k, ns, p.measure())
+        if rt is not None:
+            rt.published(k)
+        self.pub_meas.publish(m)
         self.pub_clock.publish(convert.clock(self._m_clock, ns))
-        self.pub_meas.publish(convert.measurement(self._m_meas, k, ns, p.measure()))
+        tr = p.truth()
         self.pub_truth.publish(convert.ground_truth(self._m_truth, k, ns, tr))
         self.pub_wrench.publish(convert.wrench(self._m_wrench, ns, tr.F_e))
 
