@@ -104,6 +104,49 @@ def test_local_and_fanout_delivery(rclpy_context):
             n.destroy_node()
 
 
+@pytest.mark.parametrize("defer", [True, False])
+def test_dds_publish_of_a_local_topic_waits_for_the_drain(defer):
+    """The flight computer's tick in miniature: the impedance stage publishes ``acc`` (read by the DOb
+    in this process, and by the recorder over DDS); the DOb answers with ``cmd``, which only another
+    process reads. With ``defer_dds`` the command reaches DDS before ``acc`` does, and DDS still gets
+    every ``acc`` message, in order and with its own content, although the node refills one message."""
+    from quadmanip_msgs.msg import Measurement
+    from quadmanip_ros.localbus import LocalBus
+
+    events = []
+
+    class FakePub:                                  # what LocalBus touches of an rclpy Publisher
+        def __init__(self, name):
+            self.name = name
+            self.publish = lambda m: events.append((self.name + "@dds", m.tick, float(m.q[0])))
+
+    bus = LocalBus(defer_dds=defer)
+    acc, cmd = FakePub("acc"), FakePub("cmd")
+    stats = [0, 0, 0, 0]
+    out = Measurement()
+
+    def dob(m):
+        events.append(("dob", m.tick, float(m.q[0])))
+        out.tick, out.q[0] = m.tick, -m.q[0]
+        cmd.publish(out)                            # not wrapped: no local reader, straight to DDS
+
+    bus._wrap(acc, [(dob, stats)])
+    msg = Measurement()
+    for k in range(3):                              # one drain for three ticks (a lockstep catch-up)
+        msg.tick, msg.q[0] = k, 10.0 + k
+        acc.publish(msg)
+    bus.drain()
+    local = [e for e in events if e[0] == "dob"]
+    assert local == [("dob", k, 10.0 + k) for k in range(3)]
+    dds_acc = [e for e in events if e[0] == "acc@dds"]
+    assert dds_acc == [("acc@dds", k, 10.0 + k) for k in range(3)]
+    assert not bus.deferred and not bus.queue
+    first_cmd = events.index(("cmd@dds", 0, -10.0))
+    first_acc = events.index(("acc@dds", 0, 10.0))
+    assert (first_cmd < first_acc) if defer else (first_acc < first_cmd)
+    assert stats[3] == 3
+
+
 def test_local_delivery_off_takes_every_message(rclpy_context):
     from rclpy.node import Node
 

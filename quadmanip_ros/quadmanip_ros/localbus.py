@@ -25,6 +25,14 @@ samples (keep-last history: nothing blocks) and are never taken. Limitation, doc
 docs/performance.md: a subscriber of a topic that is published inside its own process does not hear
 publishers of that topic in other processes (every loop topic of quadmanip has one publisher).
 
+DDS after the local work (``defer_dds``, default; ``QUADMANIP_LOCAL_DEFER=0`` switches it off): a
+wrapped publisher's DDS publish waits until the drain in which it was published ends. Within one tick
+of the flight computer, the impedance stage's ``joint_accel_cmd`` then reaches the DOb before it goes
+to DDS (~50-100 µs a publish here), so the actuator command, which no node of the process reads and
+is published at once, leaves one publish earlier. What DDS sees of each topic is unchanged: the same
+messages in the same order (copies: a node refills its message in place); only the order between
+topics of one drain changes.
+
 The lean loop calls ``drain()`` after each callback (and waits with a zero timeout while the queue
 is not empty): the queue is FIFO, each message goes to its
 callbacks in node order, and messages published while draining are appended and drained too (no
@@ -104,8 +112,10 @@ class LocalBus:
     per-node ``[take ns, callback ns, takes, calls]`` lists, so local deliveries count as callbacks
     of the receiving node."""
 
-    def __init__(self):
+    def __init__(self, defer_dds: bool = True):
         self.queue: deque = deque()
+        self.defer_dds = defer_dds
+        self.deferred: deque = deque()              # (DDS publish, message) to send when a drain ends
         self._orig_publish: dict[int, object] = {}
         self.local_topics: dict[str, int] = {}      # topic -> local subscriptions fed by local publishers
         self.fanout_topics: dict[str, int] = {}     # topic -> local subscriptions fed by one DDS take
@@ -152,10 +162,19 @@ class LocalBus:
         orig = self._orig_publish.setdefault(id(pub), pub.publish)
         queue = self.queue
 
-        def publish(msg, _orig=orig, _targets=targets, _append=queue.append):
-            _orig(msg)
-            if not isinstance(msg, bytes):
-                _append((_targets, clone(msg)))
+        if self.defer_dds:
+            def publish(msg, _orig=orig, _targets=targets, _append=queue.append, _defer=self.deferred.append):
+                if isinstance(msg, bytes):
+                    _orig(msg)
+                    return
+                copy = clone(msg)           # the node refills ``msg`` in place; the copy is never changed
+                _append((_targets, copy))
+                _defer((_orig, copy))
+        else:
+            def publish(msg, _orig=orig, _targets=targets, _append=queue.append):
+                _orig(msg)
+                if not isinstance(msg, bytes):
+                    _append((_targets, clone(msg)))
         pub.publish = publish
 
     def drain(self, budget_ns: int = 2_000_000, pc=time.perf_counter_ns) -> None:
@@ -164,14 +183,20 @@ class LocalBus:
         services of the process would wait until the run ends)."""
         q = self.queue
         t_end = pc() + budget_ns
-        while q and pc() < t_end:
-            targets, msg = q.popleft()
-            for cb, st in targets:
-                t0 = pc()
-                cb(msg)
-                st[1] += pc() - t0
-                st[3] += 1
-            self.delivered += 1
+        try:
+            while q and pc() < t_end:
+                targets, msg = q.popleft()
+                for cb, st in targets:
+                    t0 = pc()
+                    cb(msg)
+                    st[1] += pc() - t0
+                    st[3] += 1
+                self.delivered += 1
+        finally:
+            d = self.deferred
+            while d:
+                publish, msg = d.popleft()
+                publish(msg)
 
     def describe(self) -> dict:
         return {"local": dict(self.local_topics), "fanout": dict(self.fanout_topics), "delivered": self.delivered}

@@ -73,6 +73,12 @@ def local_delivery_enabled() -> bool:
     return os.environ.get("QUADMANIP_LOCAL_DELIVERY", "1") not in ("0", "false", "no", "")
 
 
+def local_defer_enabled() -> bool:
+    """``QUADMANIP_LOCAL_DEFER`` (default 1): with local delivery, a locally read topic goes to DDS when
+    the drain that delivered it ends (``quadmanip_ros.localbus``)."""
+    return os.environ.get("QUADMANIP_LOCAL_DEFER", "1") not in ("0", "false", "no", "")
+
+
 def default_executor() -> str:
     """The executor kind of ``run_nodes`` (and the recorder): ``QUADMANIP_EXECUTOR`` or the default."""
     return os.environ.get("QUADMANIP_EXECUTOR", "lean")
@@ -243,7 +249,7 @@ class LeanLoop:
         self.ex = executor
         if local is None:
             local = local_delivery_enabled()
-        self.bus = LocalBus() if local else None
+        self.bus = LocalBus(defer_dds=local_defer_enabled()) if local else None
         # Busy-poll for up to spin_ns before a blocking wait (QUADMANIP_SPIN_US, default 0 = off). On a
         # VM whose idle vCPUs halt, the first DDS call after a blocking wait costs several times a
         # warm one (docs/performance.md, "Wake-ups"); polling keeps the thread warm while the next
