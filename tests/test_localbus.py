@@ -97,6 +97,23 @@ def test_local_and_fanout_delivery(rclpy_context):
         assert st["a"]["takes"] == 50              # fan-out: one take per message, by the first node
         assert st["b"]["calls"] == 100 and st["a"]["calls"] == 50
         assert loop.bus.delivered == 50
+        # the run has started: the readers the routes serve are gone from DDS, the routes are not
+        assert loop.bus.detached == 2 and not list(b.subscriptions) and len(list(a.subscriptions)) == 1
+        assert _spin_until(loop, lambda: pub_local.get_subscription_count() == 1   # the tap only
+                           and pub_fan.get_subscription_count() == 1)              # a's, which is taken
+        for k in range(50, 80):
+            msg.tick = k
+            msg.q = np.full(8, float(k))
+            pub_local.publish(msg)
+            pub_fan.publish(msg)
+        assert _spin_until(loop, lambda: len(got_local) == 80 and len(got_fan_a) == 80 and len(got_fan_b) == 80)
+        assert _spin_until(tap_loop, lambda: len(got_dds) == 80)
+        for _ in range(20):
+            loop.spin_once(0.01)
+        assert [m.tick for m in got_local] == list(range(80)) and all(m.q[0] == m.tick for m in got_local)
+        assert [m.tick for m in got_fan_a] == list(range(80)) == [m.tick for m in got_fan_b]
+        assert got_dds == list(range(80))
+        assert loop.bus.local_topics == {"/local_topic": 1} and loop.bus.fanout_topics == {"/fan_topic": 2}
     finally:
         loop.close()
         tap_loop.close()

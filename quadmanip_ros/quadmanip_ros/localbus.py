@@ -19,9 +19,14 @@ decides, per topic (volatile durability, message-only callbacks, not raw):
   first, in node order) and its message handed to every local callback, in node order; the others
   are left out of the wait set.
 
-The DDS subscriptions are not destroyed, so the graph (matching, readiness barrier, `count_subscribers`)
-is the same in every deployment; the readers left out of the wait set keep their last `depth`
-samples (keep-last history: nothing blocks) and are never taken. Limitation, documented in
+Until the run starts, the DDS subscriptions stay, so the graph (matching, the start-up barriers,
+`count_subscribers`) is the same in every deployment; the readers left out of the wait set keep
+their last `depth` samples (keep-last history: nothing blocks) and are never taken. Once a message
+has gone through a route (the plant has passed its barrier), the lean loop destroys those readers
+(``detach``, default; ``QUADMANIP_LOCAL_DETACH=0`` keeps them) and keeps their routes: a matched
+reader costs the publisher CPU for every sample even if it is never taken. From then on the graph
+shows one reader per process for a fanned-out topic and none for a topic read only where it is
+published. Limitation, documented in
 docs/performance.md: a subscriber of a topic that is published inside its own process does not hear
 publishers of that topic in other processes (every loop topic of quadmanip has one publisher).
 
@@ -98,7 +103,18 @@ def clone(msg):
     return new
 
 
+class _Detached:
+    """What the routes need of a subscription whose DDS reader was destroyed (:meth:`LocalBus.detach`)."""
+
+    __slots__ = ("topic_name", "msg_type", "callback")
+
+    def __init__(self, sub):
+        self.topic_name, self.msg_type, self.callback = sub.topic_name, sub.msg_type, sub.callback
+
+
 def _eligible_sub(sub) -> bool:
+    if type(sub) is _Detached:
+        return True
     return (not sub.raw and sub._callback_type is sub.CallbackType.MessageOnly
             and sub.qos_profile.durability == DurabilityPolicy.VOLATILE)
 
@@ -112,9 +128,14 @@ class LocalBus:
     per-node ``[take ns, callback ns, takes, calls]`` lists, so local deliveries count as callbacks
     of the receiving node."""
 
-    def __init__(self, defer_dds: bool = True):
+    def __init__(self, defer_dds: bool = True, detach: bool = True):
         self.queue: deque = deque()
         self.defer_dds = defer_dds
+        self.detach_enabled = detach
+        self.seen = False                           # a message went through a route (the run has started)
+        self.detached = 0                           # DDS readers destroyed by detach()
+        self._skipped: list = []                    # (node, subscription) left out of the wait set
+        self._detached: dict[int, list] = {}        # id(node) -> its _Detached routes, in creation order
         self.deferred: deque = deque()              # (DDS publish, message) to send when a drain ends
         self._orig_publish: dict[int, object] = {}
         self.local_topics: dict[str, int] = {}      # topic -> local subscriptions fed by local publishers
@@ -127,11 +148,13 @@ class LocalBus:
         (callback, stats row) to call with its message)."""
         subs: dict[tuple, list] = {}
         pubs: dict[tuple, list] = {}
+        node_of: dict[int, object] = {}
         for node in nodes:
             st = stats_of(node)
-            for s in node.subscriptions:
+            for s in list(node.subscriptions) + self._detached.get(id(node), []):
                 if _eligible_sub(s):
                     subs.setdefault((s.topic_name, s.msg_type), []).append((s, st))
+                    node_of[id(s)] = node
             for p in node.publishers:
                 if _eligible_pub(p):
                     pubs.setdefault((p.topic_name, p.msg_type), []).append(p)
@@ -149,14 +172,37 @@ class LocalBus:
             if key in pubs:
                 for p in pubs[key]:
                     self._wrap(p, targets)
-                skip.update(id(s) for s, _ in readers)
+                skipped = [s for s, _ in readers]
                 self.local_topics[key[0]] = len(readers)
-            elif len(readers) > 1:
+            elif len(readers) > 1 and type(readers[0][0]) is not _Detached:
                 first = readers[0][0]
                 fanout[id(first)] = targets
-                skip.update(id(s) for s, _ in readers[1:])
+                skipped = [s for s, _ in readers[1:]]
                 self.fanout_topics[key[0]] = len(readers)
+            else:
+                continue
+            skip.update(id(s) for s in skipped)
+        self._skipped = [(node_of[id(s)], s) for s in (x for readers in subs.values() for x, _ in readers)
+                         if id(s) in skip and type(s) is not _Detached]
         return skip, fanout
+
+    def detach(self) -> int:
+        """Destroy the DDS readers of the subscriptions the routes serve (left out of the wait set),
+        keeping their routes. Call once the run has started (:attr:`seen`): until then they are part of
+        the graph that the start-up barriers count (quadmanip_ros.readiness, the plant's
+        ``_graph_ready``), and the barriers are one-shot. Each such reader still received every
+        sample: Fast DDS delivers to a matched reader whether or not it is ever taken, ~18 µs of the
+        publisher's CPU per reader and message here (docs/performance.md, "Session 7"). Returns how
+        many were destroyed; the loop must rebuild (destroying sets the executor stale)."""
+        n = 0
+        for node, sub in self._skipped:
+            if sub in node.subscriptions:
+                self._detached.setdefault(id(node), []).append(_Detached(sub))
+                node.destroy_subscription(sub)
+                n += 1
+        self._skipped = []
+        self.detached += n
+        return n
 
     def _wrap(self, pub, targets) -> None:
         orig = self._orig_publish.setdefault(id(pub), pub.publish)
@@ -183,6 +229,7 @@ class LocalBus:
         services of the process would wait until the run ends)."""
         q = self.queue
         t_end = pc() + budget_ns
+        self.seen = True
         try:
             while q and pc() < t_end:
                 targets, msg = q.popleft()
@@ -199,4 +246,5 @@ class LocalBus:
                 publish(msg)
 
     def describe(self) -> dict:
-        return {"local": dict(self.local_topics), "fanout": dict(self.fanout_topics), "delivered": self.delivered}
+        return {"local": dict(self.local_topics), "fanout": dict(self.fanout_topics), "delivered": self.delivered,
+                "detached": self.detached}

@@ -73,6 +73,12 @@ def local_delivery_enabled() -> bool:
     return os.environ.get("QUADMANIP_LOCAL_DELIVERY", "1") not in ("0", "false", "no", "")
 
 
+def local_detach_enabled() -> bool:
+    """``QUADMANIP_LOCAL_DETACH`` (default 1): once the run has started, the lean loop destroys the DDS
+    readers of the subscriptions that local delivery serves (``LocalBus.detach``)."""
+    return os.environ.get("QUADMANIP_LOCAL_DETACH", "1") not in ("0", "false", "no", "")
+
+
 def local_defer_enabled() -> bool:
     """``QUADMANIP_LOCAL_DEFER`` (default 1): with local delivery, a locally read topic goes to DDS when
     the drain that delivered it ends (``quadmanip_ros.localbus``)."""
@@ -249,7 +255,7 @@ class LeanLoop:
         self.ex = executor
         if local is None:
             local = local_delivery_enabled()
-        self.bus = LocalBus(defer_dds=local_defer_enabled()) if local else None
+        self.bus = LocalBus(defer_dds=local_defer_enabled(), detach=local_detach_enabled()) if local else None
         # Busy-poll for up to spin_ns before a blocking wait (QUADMANIP_SPIN_US, default 0 = off). On a
         # VM whose idle vCPUs halt, the first DDS call after a blocking wait costs several times a
         # warm one (docs/performance.md, "Wake-ups"); polling keeps the thread warm while the next
@@ -319,6 +325,9 @@ class LeanLoop:
 
     # -- one turn
     def spin_once(self, timeout_s: float) -> None:
+        bus = self.bus
+        if bus is not None and bus.seen and bus.detach_enabled and bus._skipped:
+            bus.detach()                    # the run has started: the served readers go (stale -> rebuild)
         if self.ex.stale or self._stack is None:
             self._build()
         if self.bus is not None and self.bus.queue:     # left by a turn cut short by a rebuild
@@ -384,6 +393,7 @@ class LeanLoop:
                 continue
             st[2] += 1
             if fan is not None:             # one take, every local subscriber of the topic
+                bus.seen = True
                 msg = taken[0]
                 for fcb, fst in fan:
                     t2 = pc()
