@@ -291,6 +291,13 @@ def _variant(executor: str, mode: str, local: bool, **knobs: str) -> dict[str, s
             "QUADMANIP_LOCAL_DELIVERY": "1" if local else "0", **knobs}
 
 
+#: the hops through a topic whose DDS publish local delivery defers (docs/performance.md, "Session 7")
+DEFERRED_HOPS_NOTE = ("With local delivery (`lean_local`) the DDS publish of a topic read in its own process "
+                      "(joint_accel_cmd, dob, reference, environment) waits until the drain ends, after the "
+                      "actuator command: its source timestamp is then no publish time, and the hops into and out "
+                      "of it are not transport + compute (one comes out negative). Sensor to actuator and the "
+                      "plant hop are unaffected.")
+
 _A, _S = "ASYNCHRONOUS", "SYNCHRONOUS"
 VARIANTS = {
     "baseline": _variant("single", _A, False),
@@ -707,6 +714,9 @@ def _realtime_md(r: dict[str, Any], key: str, label: str) -> list[str]:
                 if rr:
                     lines.append(f"  recorder receive (measurement) {_f(rr.get('p50'), '{:.0f}')} / "
                                  f"{_f(rr.get('p99'), '{:.0f}')}")
+        if any(run.get("hops_us") and run.get("local_delivery") and VARIANTS.get(v, {}).get("QUADMANIP_LOCAL_DEFER", "1") != "0"
+               for v, run in rts.items()):
+            lines.append("  " + DEFERRED_HOPS_NOTE)
         lines.append("")
     return lines
 
@@ -772,6 +782,9 @@ def markdown(r: dict[str, Any]) -> str:
                 lines.append(f"| {name} | " + " | ".join(
                     f"{_f(x['hops_us'][name].get('p50'), '{:.0f}')} / {_f(x['hops_us'][name].get('p99'), '{:.0f}')}"
                     for _, x in hop_runs) + " |")
+            if any(VARIANTS.get(v, {}).get("QUADMANIP_LOCAL_DELIVERY") == "1"
+                   and VARIANTS.get(v, {}).get("QUADMANIP_LOCAL_DEFER", "1") != "0" for v, _ in hop_runs):
+                lines += ["", DEFERRED_HOPS_NOTE]
             lines.append("")
         ex = [(d, v, lock[v][d]["record"]) for d in DEPLOY_ORDER for v in vs
               if lock[v].get(d, {}).get("record", {}).get("executor_stats")]
