@@ -139,7 +139,7 @@ def test_dds_publish_of_a_local_topic_waits_for_the_drain(defer):
 
     bus = LocalBus(defer_dds=defer)
     acc, cmd = FakePub("acc"), FakePub("cmd")
-    stats = [0, 0, 0, 0]
+    stats = [0, 0, 0, 0, 0]
     out = Measurement()
 
     def dob(m):
@@ -147,7 +147,7 @@ def test_dds_publish_of_a_local_topic_waits_for_the_drain(defer):
         out.tick, out.q[0] = m.tick, -m.q[0]
         cmd.publish(out)                            # not wrapped: no local reader, straight to DDS
 
-    bus._wrap(acc, [(dob, stats)])
+    bus._wrap(acc, ([(dob, stats)], []))
     msg = Measurement()
     for k in range(3):                              # one drain for three ticks (a lockstep catch-up)
         msg.tick, msg.q[0] = k, 10.0 + k
@@ -162,6 +162,73 @@ def test_dds_publish_of_a_local_topic_waits_for_the_drain(defer):
     first_acc = events.index(("acc@dds", 0, 10.0))
     assert (first_cmd < first_acc) if defer else (first_acc < first_cmd)
     assert stats[3] == 3
+
+
+def test_background_delivery_waits_for_an_idle_loop_and_keeps_the_newest():
+    """The estimator in realtime: its DOb input is set aside while the control path works, only the
+    newest message is kept, and it runs when the loop is idle or has waited too long."""
+    from quadmanip_msgs.msg import Measurement
+    from quadmanip_ros.localbus import LocalBus
+
+    class FakePub:
+        def __init__(self):
+            self.publish = lambda m: None
+
+    clock = [0]
+    bus = LocalBus(background=True, background_max_wait_ns=10_000_000)
+    pub = FakePub()
+    now_calls, later_calls = [], []
+    st_now, st_later = [0, 0, 0, 0, 0], [0, 0, 0, 0, 0]
+    bus._wrap(pub, ([(lambda m: now_calls.append(m.tick), st_now)],
+                    [(lambda m: later_calls.append(m.tick), st_later)]))
+    msg = Measurement()
+    for k in range(3):
+        msg.tick = k
+        pub.publish(msg)
+    bus.drain(pc=lambda: clock[0])
+    assert now_calls == [0, 1, 2] and later_calls == []
+    assert len(bus.background) == 1 and bus.background_skipped == 2 and st_later[4] == 2
+    clock[0] = 9_999_999
+    assert not bus.background_due(clock[0])         # queued at 0 (the first of the three): not yet
+    clock[0] = 10_000_000
+    assert bus.background_due(clock[0])
+    bus.run_background(pc=lambda: clock[0])
+    assert later_calls == [2] and not bus.background and bus.background_runs == 1 and st_later[3] == 1
+    bus.run_background()                            # nothing pending: nothing happens
+    assert later_calls == [2]
+
+
+def test_background_off_runs_every_delivery_in_the_drain():
+    from quadmanip_msgs.msg import Measurement
+    from quadmanip_ros.localbus import BACKGROUND_ATTR, LocalBus
+
+    class Sub:                                      # what build() reads of a subscription
+        def __init__(self, name, cb, bg):
+            self.topic_name, self.msg_type, self.callback = name, Measurement, cb
+            self.raw, self.CallbackType = False, type("CT", (), {"MessageOnly": 1})
+            self._callback_type = 1
+            self.qos_profile = type("Q", (), {"durability": __import__("rclpy.qos").qos.DurabilityPolicy.VOLATILE})
+            setattr(self, BACKGROUND_ATTR, bg)
+
+    class Pub:
+        def __init__(self, name):
+            self.topic_name, self.msg_type = name, Measurement
+            self.qos_profile = type("Q", (), {"durability": __import__("rclpy.qos").qos.DurabilityPolicy.VOLATILE})
+            self.publish = lambda m: None
+
+    got = []
+    for enabled, expect_bg in ((True, 1), (False, 0)):
+        got.clear()
+        node = type("N", (), {})()
+        node.subscriptions = [Sub("/t", lambda m: got.append(m.tick), True)]
+        node.publishers = [Pub("/t")]
+        bus = LocalBus(background=enabled)
+        bus.build([node], lambda n: [0, 0, 0, 0, 0])
+        m = Measurement()
+        m.tick = 4
+        node.publishers[0].publish(m)
+        bus.drain()
+        assert len(bus.background) == expect_bg and got == ([] if enabled else [4])
 
 
 def test_local_delivery_off_takes_every_message(rclpy_context):

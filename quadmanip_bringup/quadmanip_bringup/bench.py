@@ -313,6 +313,7 @@ VARIANTS = {
     "lean_local_wake0": _variant("lean", _S, True, QUADMANIP_RECORDER_WAKE_PERIOD="0"),
     "lean_local_nodefer": _variant("lean", _S, True, QUADMANIP_LOCAL_DEFER="0"),
     "lean_local_keep": _variant("lean", _S, True, QUADMANIP_LOCAL_DETACH="0"),
+    "lean_local_bg": _variant("lean", _S, True, QUADMANIP_LOCAL_BACKGROUND="1"),
     "lean_local_split": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split"),
     "lean_local_split_spin": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split", QUADMANIP_SPIN_US="1000"),
 }

@@ -27,7 +27,7 @@ from quadmanip_ros import convert, topics
 from quadmanip_ros import diagnostics as diag
 from quadmanip_ros.parameters import DeclaredParams, choice, positive
 from quadmanip_ros.readiness import ReadinessAnnouncer
-from quadmanip_ros.spin import Stopper, latest_only, run_nodes
+from quadmanip_ros.spin import Stopper, background, latest_only, run_nodes
 from quadmanip_ros.stamps import stamp_ns
 from quadmanip_ros.supervised import (LOCKSTEP_TIMEOUT, Q_MAX, REALTIME_TIMEOUT, TAU_MAX, LoopStats,
                                       SupervisedInputs, make_guard)
@@ -59,7 +59,10 @@ class FTRLSNode(Node):
         # realtime: compute on the newest measurement only, never work off a backlog (docs/integration.md)
         latest_only(self.create_subscription(Measurement, topics.MEASUREMENT.name, self._on_meas, qos),
                     self.clock_mode == "realtime" and bool(v("skip_backlog")))
-        self.create_subscription(DObOutput, topics.DOB_OUTPUT.name, self._on_dob, qos)
+        # realtime: the estimate is used one tick later; with local delivery and QUADMANIP_LOCAL_BACKGROUND=1
+        # it yields to the control path (quadmanip_ros.localbus, "Background priority")
+        background(self.create_subscription(DObOutput, topics.DOB_OUTPUT.name, self._on_dob, qos),
+                   self.clock_mode == "realtime" and bool(v("skip_backlog")))
         self._m_w, self._m_e = WrenchStamped(), EnvironmentEstimate()
         self._last_out = -1
         self.stats = LoopStats(self.est.dt)

@@ -38,6 +38,15 @@ is published at once, leaves one publish earlier. What DDS sees of each topic is
 messages in the same order (copies: a node refills its message in place); only the order between
 topics of one drain changes.
 
+Background priority (``spin.background(sub)``, honoured with ``QUADMANIP_LOCAL_BACKGROUND=1``; off by
+default, because it trades estimates for commands, docs/performance.md "Session 7"): a
+local delivery to such a subscription is set aside instead of run in the drain, newest message only
+(an older one still waiting is dropped and counted as ``skipped`` of its node), and runs when a wait
+of the lean loop finds nothing ready, or once it has waited ``background_max_wait_ns`` (10 ms). For
+work that must not delay the control path and tolerates a tick of staleness: the contact-force
+estimator in realtime (its DOb input), whose estimate the impedance stage uses one tick later
+anyway. Only local routes have it; a fanned-out or DDS delivery runs as usual.
+
 The lean loop calls ``drain()`` after each callback (and waits with a zero timeout while the queue
 is not empty): the queue is FIFO, each message goes to its
 callbacks in node order, and messages published while draining are appended and drained too (no
@@ -103,13 +112,18 @@ def clone(msg):
     return new
 
 
+#: a subscription attribute: its local deliveries run at background priority (``quadmanip_ros.spin.background``)
+BACKGROUND_ATTR = "quadmanip_background"
+
+
 class _Detached:
     """What the routes need of a subscription whose DDS reader was destroyed (:meth:`LocalBus.detach`)."""
 
-    __slots__ = ("topic_name", "msg_type", "callback")
+    __slots__ = ("topic_name", "msg_type", "callback", BACKGROUND_ATTR)
 
     def __init__(self, sub):
         self.topic_name, self.msg_type, self.callback = sub.topic_name, sub.msg_type, sub.callback
+        setattr(self, BACKGROUND_ATTR, bool(getattr(sub, BACKGROUND_ATTR, False)))
 
 
 def _eligible_sub(sub) -> bool:
@@ -128,8 +142,14 @@ class LocalBus:
     per-node ``[take ns, callback ns, takes, calls]`` lists, so local deliveries count as callbacks
     of the receiving node."""
 
-    def __init__(self, defer_dds: bool = True, detach: bool = True):
+    def __init__(self, defer_dds: bool = True, detach: bool = True, background: bool = False,
+                 background_max_wait_ns: int = 10_000_000):
         self.queue: deque = deque()
+        self.background_enabled = background
+        self.background: dict = {}                  # callback -> (stats row, newest message, queued at ns)
+        self.background_max_wait_ns = background_max_wait_ns
+        self.background_runs = 0
+        self.background_skipped = 0                 # older background messages replaced by a newer one
         self.defer_dds = defer_dds
         self.detach_enabled = detach
         self.seen = False                           # a message went through a route (the run has started)
@@ -170,8 +190,11 @@ class LocalBus:
         for key, readers in subs.items():
             targets = [(s.callback, st) for s, st in readers]
             if key in pubs:
+                is_bg = [self.background_enabled and bool(getattr(s, BACKGROUND_ATTR, False)) for s, _ in readers]
+                now = [t for t, b in zip(targets, is_bg) if not b]
+                later = [t for t, b in zip(targets, is_bg) if b]
                 for p in pubs[key]:
-                    self._wrap(p, targets)
+                    self._wrap(p, (now, later))
                 skipped = [s for s, _ in readers]
                 self.local_topics[key[0]] = len(readers)
             elif len(readers) > 1 and type(readers[0][0]) is not _Detached:
@@ -230,14 +253,21 @@ class LocalBus:
         q = self.queue
         t_end = pc() + budget_ns
         self.seen = True
+        bg = self.background
         try:
             while q and pc() < t_end:
-                targets, msg = q.popleft()
+                (targets, later), msg = q.popleft()
                 for cb, st in targets:
                     t0 = pc()
                     cb(msg)
                     st[1] += pc() - t0
                     st[3] += 1
+                for cb, st in later:        # background: the newest message only, when the loop is idle
+                    old = bg.pop(cb, None)
+                    if old is not None:
+                        self.background_skipped += 1
+                        st[4] += 1
+                    bg[cb] = (st, msg, old[2] if old is not None else pc())
                 self.delivered += 1
         finally:
             d = self.deferred
@@ -245,6 +275,26 @@ class LocalBus:
                 publish, msg = d.popleft()
                 publish(msg)
 
+    def background_due(self, now_ns: int) -> bool:
+        """A background delivery has waited ``background_max_wait_ns``: it runs even if the loop is busy."""
+        bg = self.background
+        return bool(bg) and now_ns - next(iter(bg.values()))[2] >= self.background_max_wait_ns
+
+    def run_background(self, pc=time.perf_counter_ns) -> None:
+        """Deliver the oldest pending background message (then drain what its callback published)."""
+        bg = self.background
+        if not bg:
+            return
+        cb = next(iter(bg))
+        st, msg, _ = bg.pop(cb)
+        t0 = pc()
+        cb(msg)
+        st[1] += pc() - t0
+        st[3] += 1
+        self.background_runs += 1
+        self.drain()
+
     def describe(self) -> dict:
         return {"local": dict(self.local_topics), "fanout": dict(self.fanout_topics), "delivered": self.delivered,
-                "detached": self.detached}
+                "detached": self.detached, "background_runs": self.background_runs,
+                "background_skipped": self.background_skipped}

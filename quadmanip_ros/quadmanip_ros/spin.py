@@ -40,7 +40,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
-from .localbus import LocalBus
+from .localbus import BACKGROUND_ATTR, LocalBus
 
 
 class Stopper:
@@ -71,6 +71,22 @@ def local_delivery_enabled() -> bool:
     """``QUADMANIP_LOCAL_DELIVERY`` (default 1): the lean loop delivers messages between the nodes of
     one process locally (``quadmanip_ros.localbus``); 0 sends every message through DDS."""
     return os.environ.get("QUADMANIP_LOCAL_DELIVERY", "1") not in ("0", "false", "no", "")
+
+
+def background(sub, on: bool = True):
+    """Mark a subscription *background*: with local delivery, the lean loop runs its callback only when
+    nothing else is ready (or it has waited 10 ms), on the newest message alone
+    (``quadmanip_ros.localbus``). For work off the control path that tolerates a tick of staleness.
+    Other executors and DDS deliveries ignore the mark. Returns ``sub``."""
+    setattr(sub, BACKGROUND_ATTR, bool(on))
+    return sub
+
+
+def local_background_enabled() -> bool:
+    """``QUADMANIP_LOCAL_BACKGROUND`` (default 0): honour :func:`background` marks. Off by default: in
+    realtime it raised the commands answered from 85-91 % to 97 % of the ticks, but the estimator
+    then published for only 54-57 % of them, against 85-91 % (docs/performance.md, "Session 7")."""
+    return os.environ.get("QUADMANIP_LOCAL_BACKGROUND", "0") not in ("0", "false", "no", "")
 
 
 def local_detach_enabled() -> bool:
@@ -255,7 +271,8 @@ class LeanLoop:
         self.ex = executor
         if local is None:
             local = local_delivery_enabled()
-        self.bus = LocalBus(defer_dds=local_defer_enabled(), detach=local_detach_enabled()) if local else None
+        self.bus = LocalBus(defer_dds=local_defer_enabled(), detach=local_detach_enabled(),
+                            background=local_background_enabled()) if local else None
         # Busy-poll for up to spin_ns before a blocking wait (QUADMANIP_SPIN_US, default 0 = off). On a
         # VM whose idle vCPUs halt, the first DDS call after a blocking wait costs several times a
         # warm one (docs/performance.md, "Wake-ups"); polling keeps the thread warm while the next
@@ -335,7 +352,11 @@ class LeanLoop:
         pc = time.perf_counter_ns
         ws = self._ws
         bus = self.bus
-        timeout_ns = 0 if bus is not None and bus.queue else int(timeout_s * 1e9)
+        if bus is not None and bus.background and bus.background_due(pc()):
+            bus.run_background()            # waited too long behind a busy loop
+            if self.ex.stale:
+                return
+        timeout_ns = 0 if bus is not None and (bus.queue or bus.background) else int(timeout_s * 1e9)
         spin_until = pc() + self.spin_ns if self.spin_ns and timeout_ns else 0
         while True:
             ws.clear_entities()
@@ -358,6 +379,10 @@ class LeanLoop:
             ready_t = ws.get_ready_entities("timer")
             ready_s = ws.get_ready_entities("subscription")
             break
+        if not ready_t and not ready_s and bus is not None and bus.background and not bus.queue:
+            bus.run_background()            # the loop is idle: the background work's turn
+            if self.ex.stale:
+                return
         for ptr in ready_t:
             tmr, st = self._timers[ptr]
             h = tmr.handle
