@@ -79,19 +79,24 @@ def test_local_and_fanout_delivery(rclpy_context):
         assert _spin_until(loop, lambda: pub_local.get_subscription_count() >= 2 and
                            pub_fan.get_subscription_count() >= 2)
         msg = Measurement()
-        for k in range(50):                   # one preallocated message, refilled: copies must not alias
-            msg.tick = k
-            msg.q = np.full(8, float(k))
-            pub_local.publish(msg)
-            pub_fan.publish(msg)
-        assert _spin_until(loop, lambda: len(got_local) == 50 and len(got_fan_a) == 50 and len(got_fan_b) == 50)
-        assert _spin_until(tap_loop, lambda: len(got_dds) == 50)
-        for _ in range(20):                   # nothing more arrives: no duplicate over DDS
-            loop.spin_once(0.01)
-        assert [m.tick for m in got_local] == list(range(50))
-        assert all(m.q[0] == m.tick for m in got_local)
-        assert [m.tick for m in got_fan_a] == list(range(50)) == [m.tick for m in got_fan_b]
-        assert got_dds == list(range(50))
+
+        def publish_and_check(first: int, last: int) -> None:
+            for k in range(first, last):      # one preallocated message, refilled: copies must not alias
+                msg.tick = k
+                msg.q = np.full(8, float(k))
+                pub_local.publish(msg)
+                pub_fan.publish(msg)
+            assert _spin_until(loop, lambda: len(got_local) == last and len(got_fan_a) == last
+                               and len(got_fan_b) == last)
+            assert _spin_until(tap_loop, lambda: len(got_dds) == last)
+            for _ in range(20):               # nothing more arrives: no duplicate over DDS
+                loop.spin_once(0.01)
+            assert [m.tick for m in got_local] == list(range(last))
+            assert all(m.q[0] == m.tick for m in got_local)
+            assert [m.tick for m in got_fan_a] == list(range(last)) == [m.tick for m in got_fan_b]
+            assert got_dds == list(range(last))
+
+        publish_and_check(0, 50)
         st = loop.stats_us()
         assert st["b"]["takes"] == 0               # local: delivered without a DDS take
         assert st["a"]["takes"] == 50              # fan-out: one take per message, by the first node
@@ -101,18 +106,7 @@ def test_local_and_fanout_delivery(rclpy_context):
         assert loop.bus.detached == 2 and not list(b.subscriptions) and len(list(a.subscriptions)) == 1
         assert _spin_until(loop, lambda: pub_local.get_subscription_count() == 1   # the tap only
                            and pub_fan.get_subscription_count() == 1)              # a's, which is taken
-        for k in range(50, 80):
-            msg.tick = k
-            msg.q = np.full(8, float(k))
-            pub_local.publish(msg)
-            pub_fan.publish(msg)
-        assert _spin_until(loop, lambda: len(got_local) == 80 and len(got_fan_a) == 80 and len(got_fan_b) == 80)
-        assert _spin_until(tap_loop, lambda: len(got_dds) == 80)
-        for _ in range(20):
-            loop.spin_once(0.01)
-        assert [m.tick for m in got_local] == list(range(80)) and all(m.q[0] == m.tick for m in got_local)
-        assert [m.tick for m in got_fan_a] == list(range(80)) == [m.tick for m in got_fan_b]
-        assert got_dds == list(range(80))
+        publish_and_check(50, 80)
         assert loop.bus.local_topics == {"/local_topic": 1} and loop.bus.fanout_topics == {"/fan_topic": 2}
     finally:
         loop.close()

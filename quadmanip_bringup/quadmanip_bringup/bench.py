@@ -429,9 +429,9 @@ def bag_hops(bag: pathlib.Path, dt_ns: int, realtime: bool, ticks: int | None = 
         out["ticks_in_bag"] = {t: sum(1 for k in v if 0 <= k < ticks) for t, v in pub.items()}
         # where the plant's topics (one message every tick, either clock) have holes: at the start, the
         # end or in the run tell apart discovery, the final drain and a lag (issue 10)
-        from .runner import PLANT_PUBLISHED
+        from .runner import plant_published
         out["plant_ticks_missing"] = {t.full(): missing_ranges(pub.get(t.full(), {}), ticks)
-                                      for t in PLANT_PUBLISHED}
+                                      for t in plant_published("realtime" if realtime else "lockstep")}
     if realtime:
         out["recorder_receive_us"] = {t: _qstats(v) for t, v in recv.items()}
     return out
@@ -560,10 +560,10 @@ def _loss_and_hops(d: dict[str, Any], bag: pathlib.Path, scenario, clock: str, h
     except Exception as exc:  # a bench figure, never a failure of the run
         d["hops_error"] = f"{type(exc).__name__}: {exc}"
         return
-    from .runner import RECORDED
+    from .runner import recorded as recorded_topics
     inbag = h.pop("ticks_in_bag")
     d["recorder_missing_ticks"] = {t: r for t, r in h.pop("plant_ticks_missing").items() if r}
-    recorded = {t.full() for t in RECORDED} - {"/diagnostics"}   # a topic absent from the bag counts too
+    recorded = {t.full() for t in recorded_topics(clock)} - {"/diagnostics"}   # a topic absent from the bag counts too
     d["recorder_lost"] = {t: min(published.get(t, 0), ticks) - inbag.get(t, 0) for t in sorted(recorded)}
     d["recorder_lost_total"] = int(sum(d["recorder_lost"].values()))
     if hops:

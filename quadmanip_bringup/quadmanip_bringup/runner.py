@@ -30,8 +30,19 @@ DEPLOYMENTS = {
 }
 RECORDED = (T.CLOCK, T.MEASUREMENT, T.GROUND_TRUTH, T.CONTACT_WRENCH_TRUE, T.REFERENCE, T.JOINT_ACCEL_CMD,
             T.ACTUATOR_CMD, T.DOB_OUTPUT, T.CONTACT_WRENCH_ESTIMATE, T.ENVIRONMENT_ESTIMATE, T.DIAGNOSTICS)
-#: what the plant publishes once per tick in either clock mode
+#: what the plant publishes once per tick in lockstep (in realtime all but /clock: :func:`plant_published`)
 PLANT_PUBLISHED = (T.CLOCK, T.MEASUREMENT, T.GROUND_TRUTH, T.CONTACT_WRENCH_TRUE)
+
+
+def recorded(clock: str) -> tuple:
+    """The topics a run records: :data:`RECORDED`, without /clock in realtime, where the plant does not
+    publish sim time (quadmanip_sim.plant_node)."""
+    return RECORDED if clock == "lockstep" else tuple(t for t in RECORDED if t is not T.CLOCK)
+
+
+def plant_published(clock: str) -> tuple:
+    """The topics the plant publishes once per tick with ``clock``."""
+    return PLANT_PUBLISHED if clock == "lockstep" else tuple(t for t in PLANT_PUBLISHED if t is not T.CLOCK)
 #: the recorder's keep-last depth per topic in realtime: 10 s at 1 kHz
 REALTIME_RECORDER_DEPTH = 10_000
 # subscribers of sim/measurement: impedance, dob, ftrls, reference, recorder
@@ -58,7 +69,8 @@ class Proc:
     log: pathlib.Path
 
 
-def recorder_env(env: dict[str, str], logdir: pathlib.Path, depth: int) -> tuple[dict[str, str], int]:
+def recorder_env(env: dict[str, str], logdir: pathlib.Path, depth: int,
+                 topics: tuple = RECORDED) -> tuple[dict[str, str], int]:
     """The recorder's environment: ``env`` plus a Fast DDS profiles file (written to ``logdir``, which
     ends up in the bag's ``logs/``) that reserves ``depth`` samples of the reader queue of every 1 kHz
     recorded topic when it is created (:mod:`.ddsprofile`): then a lag does not grow its memory.
@@ -67,7 +79,7 @@ def recorder_env(env: dict[str, str], logdir: pathlib.Path, depth: int) -> tuple
     if user_profiles_file(env) is not None:
         return env, 0
     path = logdir / "recorder_fastdds_profiles.xml"
-    path.write_text(reader_reservation_xml({t.full(): depth for t in RECORDED if t.rate_hz >= 1000.0}),
+    path.write_text(reader_reservation_xml({t.full(): depth for t in topics if t.rate_hz >= 1000.0}),
                     encoding="utf-8")
     return {**env, PROFILES_ENV[0]: str(path)}, depth
 
@@ -210,7 +222,7 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
     t_start = time.monotonic()
     try:
         if record:
-            rec_topics = [f"{t.full()}:{t.type_name}" for t in RECORDED]
+            rec_topics = [f"{t.full()}:{t.type_name}" for t in recorded(clock)]
             rec_cmd = [sys.executable, "-m", "quadmanip_bringup.recorder_node", "--ros-args",
                        "-p", "use_sim_time:=" + ("true" if clock == "lockstep" else "false"),
                        "-p", f"output:={out}", "-p", "topics:=[" + ",".join(f"'{t}'" for t in rec_topics) + "]"]
@@ -221,7 +233,7 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
                 # ticks; a recorder lagging at nice 10 may still be taking when told to stop, and
                 # "nothing new for 0.2 s" can come from a stall of the machine, not from the end
                 rec_cmd += ["-p", f"expect_count:={scenario.ticks}", "-p", "expect_topics:=["
-                            + ",".join(f"'{t.full()}'" for t in PLANT_PUBLISHED) + "]"]
+                            + ",".join(f"'{t.full()}'" for t in plant_published(clock)) + "]"]
             # realtime: the recorder is off the control path; a lower CPU priority lets the plant and the
             # controllers run first when the cores are short, and its reader queues absorb the wait:
             # REALTIME_RECORDER_DEPTH messages per topic (1000, one second, lost ~490 per plant topic in
@@ -236,7 +248,7 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
             rec_cmd += ["-p", f"writer_nice:={rec_nice}"]
             if recorder_wake_period() is not None:
                 rec_cmd += ["-p", f"wake_period:={float(recorder_wake_period())}"]
-            rec_env, reserved = recorder_env(env, logdir, depth)
+            rec_env, reserved = recorder_env(env, logdir, depth, recorded(clock))
             rec = _start("recorder", rec_cmd, rec_env, logdir, cpus=plan.get("recorder"))
             procs.append(rec)
             deadline = time.monotonic() + 60

@@ -148,7 +148,7 @@ def test_loss_counts_missing_messages_and_a_topic_absent_from_the_bag(tmp_path):
     import types
 
     from quadmanip_bringup.bagfile import BagWriter
-    from quadmanip_bringup.runner import RECORDED
+    from quadmanip_bringup.runner import RECORDED, recorded
 
     dt = 1_000_000
     meas, acc = "/quadmanip/sim/measurement", "/quadmanip/control/joint_accel_cmd"
@@ -167,6 +167,8 @@ def test_loss_counts_missing_messages_and_a_topic_absent_from_the_bag(tmp_path):
     assert d["recorder_lost"][acc] == 1
     assert d["recorder_lost"]["/quadmanip/control/actuator_cmd"] == 30
     assert "/diagnostics" not in d["recorder_lost"]
-    assert set(d["recorder_lost"]) == {t.full() for t in RECORDED} - {"/diagnostics"}
+    # realtime records no /clock (the plant publishes sim time in lockstep only)
+    assert set(d["recorder_lost"]) == {t.full() for t in recorded("realtime")} - {"/diagnostics"}
+    assert "/clock" not in d["recorder_lost"] and "/clock" in {t.full() for t in RECORDED}
     assert d["recorder_lost_total"] == 31
     assert "hops_us" not in d

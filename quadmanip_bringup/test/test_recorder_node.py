@@ -162,6 +162,16 @@ def publish_ticks(pubs: dict[str, object], ticks: int, rate_hz: float = 1000.0) 
             time.sleep(0.0002)
 
 
+def start_recording(domain: DomainLease, recorders: list, publisher_node, bag: Path, *params: str):
+    """A recorder of TOPICS into ``bag`` (with ``params``), ready and matched by the test's publishers."""
+    rec = Recorder(domain.env(), f"output:={bag}", topic_params(), *params)
+    recorders.append(rec)
+    rec.wait_ready()
+    pubs = make_publishers(publisher_node)
+    wait_matched(pubs, rec)
+    return rec, pubs
+
+
 def expected(ticks: int) -> dict[str, int]:
     return {"/clock": ticks, "/qm/measurement": ticks, "/qm/wrench": (ticks + 1) // 2}
 
@@ -195,11 +205,7 @@ def measurement_ticks(bag: Path) -> list[int]:
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_recorder_writes_exactly_what_was_published(tmp_path, domain, recorders, publisher_node, sig):
     bag = tmp_path / "rec"
-    rec = Recorder(domain.env(), f"output:={bag}", topic_params())
-    recorders.append(rec)
-    rec.wait_ready()
-    pubs = make_publishers(publisher_node)
-    wait_matched(pubs, rec)
+    rec, pubs = start_recording(domain, recorders, publisher_node, bag)
     ticks = 1500
     publish_ticks(pubs, ticks)
     time.sleep(0.3)  # the recorder drains what DDS still holds after the signal as well
@@ -221,11 +227,7 @@ def test_recorder_takes_in_batches_one_wake_up_per_period(tmp_path, domain, reco
     """With ``wake_period`` the loop sleeps between wake-ups: messages gather in the reader queues and
     are taken together, and nothing is lost or reordered."""
     bag = tmp_path / "batched"
-    rec = Recorder(domain.env(), f"output:={bag}", topic_params(), "wake_period:=0.02")
-    recorders.append(rec)
-    rec.wait_ready()
-    pubs = make_publishers(publisher_node)
-    wait_matched(pubs, rec)
+    rec, pubs = start_recording(domain, recorders, publisher_node, bag, "wake_period:=0.02")
     ticks = 1500
     t0 = time.monotonic()
     publish_ticks(pubs, ticks)
@@ -242,11 +244,7 @@ def test_recorder_takes_in_batches_one_wake_up_per_period(tmp_path, domain, reco
 
 def test_recorder_uses_sim_time_when_asked(tmp_path, domain, recorders, publisher_node):
     bag = tmp_path / "sim"
-    rec = Recorder(domain.env(), f"output:={bag}", topic_params(), "use_sim_time:=true")
-    recorders.append(rec)
-    rec.wait_ready()
-    pubs = make_publishers(publisher_node)
-    wait_matched(pubs, rec)
+    rec, pubs = start_recording(domain, recorders, publisher_node, bag, "use_sim_time:=true")
     ticks = 400
     publish_ticks(pubs, ticks)
     time.sleep(0.3)
@@ -260,11 +258,7 @@ def test_recorder_uses_sim_time_when_asked(tmp_path, domain, recorders, publishe
 
 def test_sigkilled_recorder_leaves_a_repairable_bag(tmp_path, domain, recorders, publisher_node):
     bag = tmp_path / "killed"
-    rec = Recorder(domain.env(), f"output:={bag}", topic_params())
-    recorders.append(rec)
-    rec.wait_ready()
-    pubs = make_publishers(publisher_node)
-    wait_matched(pubs, rec)
+    rec, pubs = start_recording(domain, recorders, publisher_node, bag)
     ticks = 1200
     publish_ticks(pubs, ticks)
     time.sleep(1.5)  # longer than the chunk's wall-clock bound (0.5 s): everything is on disk
@@ -421,11 +415,7 @@ def test_summary_has_the_allocator_early_and_at_the_end(tmp_path, domain, record
     if not mallocstats.available():
         pytest.skip("not glibc")
     bag = tmp_path / "malloc"
-    rec = Recorder(domain.env(), f"output:={bag}", topic_params(), "malloc_stats_after:=0.1")
-    recorders.append(rec)
-    rec.wait_ready()
-    pubs = make_publishers(publisher_node)
-    wait_matched(pubs, rec)
+    rec, pubs = start_recording(domain, recorders, publisher_node, bag, "malloc_stats_after:=0.1")
     publish_ticks(pubs, 300)
     assert rec.signal(signal.SIGINT) == 0, rec.output()
     m = rec.summary()["malloc"]

@@ -1,7 +1,9 @@
 """Plant node: the simulated aircraft on the ROS graph (a thin adapter around `quadmanip_sim.plant.Plant`).
 
-Publishes each tick k (stamped t_k = k dt): `/clock`, `sim/measurement` (noisy q_k), `sim/ground_truth`,
-`sim/contact_wrench_true` (geometry_msgs/WrenchStamped, frame `world`); subscribes
+Publishes each tick k (stamped t_k = k dt): `sim/measurement` (noisy q_k), `sim/ground_truth`,
+`sim/contact_wrench_true` (geometry_msgs/WrenchStamped, frame `world`) and, in lockstep only, `/clock`
+(sim time: the graph runs on it there; in realtime every node runs on the system clock, and a `/clock`
+would only mislead a `use_sim_time` node; the stamps carry t_k either way); subscribes
 `control/actuator_cmd`.
 
 Clocks (parameter `clock`):
@@ -162,7 +164,9 @@ class PlantNode(Node):
         self.n_ticks = int(round(float(v("duration")) * params.sensors.rate))
         self.command_timeout = float(v("command_timeout"))
         qos = topics.reliable()
-        self.pub_clock = self.create_publisher(Clock, topics.CLOCK.name, qos)
+        # sim time is the graph's clock in lockstep only (module docstring)
+        self.pub_clock = (self.create_publisher(Clock, topics.CLOCK.name, qos)
+                          if self.clock_mode == "lockstep" else None)
         self.pub_meas = self.create_publisher(Measurement, topics.MEASUREMENT.name, qos)
         self.pub_truth = self.create_publisher(GroundTruth, topics.GROUND_TRUTH.name, qos)
         self.pub_wrench = self.create_publisher(WrenchStamped, topics.CONTACT_WRENCH_TRUE.name, qos)
@@ -206,7 +210,7 @@ class PlantNode(Node):
         rec = 1 if self.decl.value("graph_recorder") else 0
         if not (self.pub_meas.get_subscription_count() >= self._wait_subs
                 and self.sub_cmd.get_publisher_count() >= 1
-                and self.pub_clock.get_subscription_count() >= rec
+                and (self.pub_clock is None or self.pub_clock.get_subscription_count() >= rec)
                 and self.pub_truth.get_subscription_count() >= rec
                 and self.pub_wrench.get_subscription_count() >= rec):
             self._ready_since = None
@@ -226,7 +230,8 @@ class PlantNode(Node):
                     self._ready_since = None
                     return False
             if extra and any(self.count_subscribers(t.full(ns)) < 1 for t in
-                             (topics.CLOCK, topics.GROUND_TRUTH, topics.CONTACT_WRENCH_TRUE)):
+                             ((topics.CLOCK,) if self.pub_clock is not None else ())
+                             + (topics.GROUND_TRUTH, topics.CONTACT_WRENCH_TRUE)):
                 self._ready_since = None
                 return False
         now = time.monotonic()
@@ -424,7 +429,9 @@ class PlantNode(Node):
         if rt is not None:
             rt.published(k)
         self.pub_meas.publish(m)
-        self.pub_clock.publish(convert.clock(self._m_clock, ns))
+        convert.clock(self._m_clock, ns)    # also the diagnostics' stamp
+        if self.pub_clock is not None:
+            self.pub_clock.publish(self._m_clock)
         tr = p.truth()
         self.pub_truth.publish(convert.ground_truth(self._m_truth, k, ns, tr))
         self.pub_wrench.publish(convert.wrench(self._m_wrench, ns, tr.F_e))

@@ -88,3 +88,66 @@ def test_lockstep_one_measurement_per_command_then_timeout_fault():
             else:
                 os.environ[k] = v
         lease.release()
+
+
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_clock_topic_only_in_lockstep(clock):
+    """The plant publishes sim time on /clock in lockstep, where the graph runs on it, and not in
+    realtime, where every node runs on the system clock (the stamps carry t_k either way)."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rosgraph_msgs.msg import Clock
+
+    from quadmanip_msgs.msg import ActuatorCommand, Measurement
+    from quadmanip_ros import convert, topics
+
+    lease = acquire_domain()
+    env = lease.env()
+    plant = _start_plant(env, "-p", f"clock:={clock}", "-p", "duration:=0.3", "-p", "wait_for_subscribers:=1")
+    saved = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
+    os.environ.update(ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"], ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        node = Node("fake_controller", namespace=topics.NAMESPACE, context=ctx)
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        u = hover_input(Params.load())
+        pub = node.create_publisher(ActuatorCommand, topics.ACTUATOR_CMD.name, topics.reliable())
+        stamps, clocks, publishers, last = [], [], [], [None]
+        cmd = ActuatorCommand()
+
+        def on_meas(m: Measurement):
+            stamps.append(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec - m.tick * 1_000_000)
+            last[0] = (m.header.stamp.sec, m.header.stamp.nanosec)
+            publishers.append(node.count_publishers("/clock"))
+            pub.publish(convert.actuator(cmd, m.tick, m.tick * 1_000_000, u, 0))
+
+        node.create_subscription(Measurement, topics.MEASUREMENT.name, on_meas, topics.reliable())
+        node.create_subscription(Clock, "/clock", lambda c: clocks.append(c), topics.reliable())
+        deadline = time.monotonic() + 60.0   # failure bound only
+        while plant.poll() is None and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.05)
+        for _ in range(20):
+            ex.spin_once(timeout_sec=0.01)
+        out = plant.stdout.read()
+        assert plant.returncode is not None, out
+        assert len(stamps) >= 100, out                   # the run flew and measured
+        assert set(stamps) == {0}                        # stamp = t_k = k dt in both modes
+        if clock == "lockstep":                          # one /clock per tick, the last one = the last tick
+            assert clocks and (clocks[-1].clock.sec, clocks[-1].clock.nanosec) == last[0]
+            assert set(publishers) == {1}
+        else:
+            assert clocks == [] and set(publishers) == {0}
+        node.destroy_node()
+    finally:
+        ctx.try_shutdown()
+        _kill(plant)
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+        lease.release()
