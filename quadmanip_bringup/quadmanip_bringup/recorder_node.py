@@ -29,9 +29,9 @@ Run: ``python -m quadmanip_bringup.recorder_node --ros-args -p output:=DIR -p to
   writer's keep-last history had dropped them). ``dds_lost`` in the summary, per topic.
 - Wake-ups: after each wake-up the loop takes what is ready and sleeps the rest of ``wake_period``
   (default 5 ms; 0 = wake for every message), so messages are taken in batches. A wake-up costs more
-  CPU here than the takes (a VM exit, cold caches): 5 ms cut the recorder from 0.37 to 0.24 cores in a
-  realtime run (docs/performance.md, "Session 7"). ``qos_depth`` must hold four periods of a 1 kHz
-  topic.
+  CPU here than the takes (a VM exit, cold caches): 5 ms halved the recorder's CPU, 0.33-0.37 -> 0.17-0.22
+  cores in lockstep and realtime (docs/performance.md, "Session 7"). ``qos_depth`` must hold four
+  periods of a 1 kHz topic.
 - Priority: ``writer_nice`` (0-19) lowers the priority of the recorder's Python thread (taking,
   writing) and not of its DDS threads, so that behind a busy control loop the samples still move
   from the publishers into the reader queues (``qos_depth``) while the writing waits.
