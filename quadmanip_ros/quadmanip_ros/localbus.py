@@ -209,6 +209,10 @@ class LocalBus:
                          if id(s) in skip and type(s) is not _Detached]
         return skip, fanout
 
+    def detach_due(self) -> bool:
+        """The run has started and some served DDS readers are still there (:meth:`detach`)."""
+        return self.detach_enabled and self.seen and bool(self._skipped)
+
     def detach(self) -> int:
         """Destroy the DDS readers of the subscriptions the routes serve (left out of the wait set),
         keeping their routes. Call once the run has started (:attr:`seen`): until then they are part of

@@ -343,7 +343,7 @@ class LeanLoop:
     # -- one turn
     def spin_once(self, timeout_s: float) -> None:
         bus = self.bus
-        if bus is not None and bus.seen and bus.detach_enabled and bus._skipped:
+        if bus is not None and bus.detach_due():
             bus.detach()                    # the run has started: the served readers go (stale -> rebuild)
         if self.ex.stale or self._stack is None:
             self._build()
