@@ -139,8 +139,8 @@ def _eligible_pub(pub) -> bool:
 
 class LocalBus:
     """The routes of one process (see the module docstring). ``stats`` rows are the lean loop's
-    per-node ``[take ns, callback ns, takes, calls]`` lists, so local deliveries count as callbacks
-    of the receiving node."""
+    per-node ``[take ns, callback ns, takes, calls, skipped]`` lists, so local deliveries count as
+    callbacks of the receiving node."""
 
     def __init__(self, defer_dds: bool = True, detach: bool = True, background: bool = False,
                  background_max_wait_ns: int = 10_000_000):
@@ -267,11 +267,13 @@ class LocalBus:
                     st[1] += pc() - t0
                     st[3] += 1
                 for cb, st in later:        # background: the newest message only, when the loop is idle
-                    old = bg.pop(cb, None)
-                    if old is not None:
+                    old = bg.get(cb)
+                    if old is None:
+                        bg[cb] = (st, msg, pc())
+                    else:                   # replaced in place: the entry keeps its place and its age
+                        bg[cb] = (st, msg, old[2])
                         self.background_skipped += 1
                         st[4] += 1
-                    bg[cb] = (st, msg, old[2] if old is not None else pc())
                 self.delivered += 1
         finally:
             d = self.deferred

@@ -67,10 +67,15 @@ def latest_only(sub, on: bool = True):
     return sub
 
 
+def _env_flag(name: str, default: str) -> bool:
+    """An on/off switch from the environment: anything but 0, false, no or empty is on."""
+    return os.environ.get(name, default) not in ("0", "false", "no", "")
+
+
 def local_delivery_enabled() -> bool:
     """``QUADMANIP_LOCAL_DELIVERY`` (default 1): the lean loop delivers messages between the nodes of
     one process locally (``quadmanip_ros.localbus``); 0 sends every message through DDS."""
-    return os.environ.get("QUADMANIP_LOCAL_DELIVERY", "1") not in ("0", "false", "no", "")
+    return _env_flag("QUADMANIP_LOCAL_DELIVERY", "1")
 
 
 def background(sub, on: bool = True):
@@ -86,19 +91,19 @@ def local_background_enabled() -> bool:
     """``QUADMANIP_LOCAL_BACKGROUND`` (default 0): honour :func:`background` marks. Off by default: in
     realtime it raised the commands answered from 85-91 % to 97 % of the ticks, but the estimator
     then published for only 54-57 % of them, against 85-91 % (docs/performance.md, "Session 7")."""
-    return os.environ.get("QUADMANIP_LOCAL_BACKGROUND", "0") not in ("0", "false", "no", "")
+    return _env_flag("QUADMANIP_LOCAL_BACKGROUND", "0")
 
 
 def local_detach_enabled() -> bool:
     """``QUADMANIP_LOCAL_DETACH`` (default 1): once the run has started, the lean loop destroys the DDS
     readers of the subscriptions that local delivery serves (``LocalBus.detach``)."""
-    return os.environ.get("QUADMANIP_LOCAL_DETACH", "1") not in ("0", "false", "no", "")
+    return _env_flag("QUADMANIP_LOCAL_DETACH", "1")
 
 
 def local_defer_enabled() -> bool:
     """``QUADMANIP_LOCAL_DEFER`` (default 1): with local delivery, a locally read topic goes to DDS when
     the drain that delivered it ends (``quadmanip_ros.localbus``)."""
-    return os.environ.get("QUADMANIP_LOCAL_DEFER", "1") not in ("0", "false", "no", "")
+    return _env_flag("QUADMANIP_LOCAL_DEFER", "1")
 
 
 def default_executor() -> str:
