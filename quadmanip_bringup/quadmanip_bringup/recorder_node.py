@@ -24,6 +24,9 @@ Run: ``python -m quadmanip_bringup.recorder_node --ros-args -p output:=DIR -p to
   runner to compare with what was published. Exit status 0; 2 for an invalid parameter; 1 if writing
   failed. ``expect_topics`` defaults to every recorded topic but /diagnostics (lockstep: one message
   per tick on each); in realtime only the plant's topics carry one per tick, and the runner names those.
+- Matching: each time the number of publishers a subscription has matched changes, the recorder
+  prints ``RECORDER_MATCHED {"topic": n}`` (the reader's side: a writer can count a reader as matched
+  before the reader has matched it, and a volatile reader misses what comes before).
 - Loss seen by DDS: each subscription counts its ``message_lost`` events (samples that the reader
   knows were sent and will never have: a gap the reliable protocol could not repair, because the
   writer's keep-last history had dropped them). ``dds_lost`` in the summary, per topic.
@@ -206,6 +209,7 @@ class Recorder(Node):
         self.received: dict[str, int] = {}
         self.dds_lost: dict[str, int] = {}
         self.wakeups = 0    # wake-ups of the writing loop that found messages (spin_until_stopped)
+        self.matched: dict[str, int] = {}   # publishers matched per topic, the reader's side
         self.malloc_first: dict[str, Any] | None = None
         self.malloc_stop: dict[str, Any] | None = None
         self._pending: list[tuple[str, bytes, int, int]] = []
@@ -279,8 +283,19 @@ class Recorder(Node):
             # total_count_change is not always the sum of the merged ones
             dds_lost[topic] = max(dds_lost[topic], int(info.total_count))
 
+        matched = self.matched
+
+        def on_matched(info: Any, topic: str = name) -> None:
+            # the reader's side of the match: a volatile reader that matches a writer late gets only
+            # what comes after (the writer's side can already count it as matched)
+            n = int(info.current_count)
+            if matched.get(topic) != n:
+                matched[topic] = n
+                print("RECORDER_MATCHED " + json.dumps({topic: n}), flush=True)
+
         sub = self.create_subscription(cls, name, on_message, qos, raw=True,
-                                       event_callbacks=SubscriptionEventCallbacks(message_lost=on_lost))
+                                       event_callbacks=SubscriptionEventCallbacks(message_lost=on_lost,
+                                                                                  matched=on_matched))
         self._topic_subs[name] = sub
         self._topic_cls[name] = cls
         self.get_logger().info(f"recording {name} [{type_name}]")

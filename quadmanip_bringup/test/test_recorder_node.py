@@ -131,8 +131,21 @@ def make_publishers(node) -> dict[str, object]:
 
 
 def wait_matched(pubs: dict[str, object], recorder: Recorder) -> None:
+    """Both sides of every match: the writers see the recorder's readers, and the recorder's readers
+    (``RECORDER_MATCHED``) see the writers. The writer's side alone is not enough: a volatile reader
+    that matches later receives only what is published after (a full-suite run once lost all but the
+    last 3 of 600 /qm/wrench messages that way)."""
     deadline = time.monotonic() + DEADLINE_S
-    while any(p.get_subscription_count() < 1 for p in pubs.values()):
+
+    def reader_side() -> dict[str, int]:
+        seen: dict[str, int] = {}
+        for line in list(recorder.lines):
+            if line.startswith("RECORDER_MATCHED "):
+                seen.update(json.loads(line[len("RECORDER_MATCHED "):]))
+        return seen
+
+    while (any(p.get_subscription_count() < 1 for p in pubs.values())
+           or any(reader_side().get(name, 0) < 1 for name in pubs)):
         assert time.monotonic() < deadline, "recorder never subscribed:\n" + recorder.output()
         assert recorder.proc.poll() is None, "recorder exited:\n" + recorder.output()
         time.sleep(0.05)
