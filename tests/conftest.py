@@ -19,15 +19,8 @@ from quadmanip_bringup.isolation import acquire_domain
 def ros_domain():
     """A leased domain id, applied to this process's environment for the whole session."""
     lease = acquire_domain()
-    saved = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOCALHOST_ONLY")}
-    lease.apply()
-    os.environ.pop("ROS_LOCALHOST_ONLY", None)
-    yield lease
-    for k, v in saved.items():
-        if v is None:
-            os.environ.pop(k, None)
-        else:
-            os.environ[k] = v
+    with lease.applied():
+        yield lease
     lease.release()
 
 

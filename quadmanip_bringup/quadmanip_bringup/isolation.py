@@ -10,8 +10,10 @@ import fcntl
 import os
 import random
 import tempfile
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 # Fast DDS maps a domain id to UDP ports 7400 + 250 * id + ...; ids up to 101 stay in the port range
 # that every RMW accepts with the default participant-id range. 0 is the ROS default: never used here.
@@ -37,6 +39,23 @@ class DomainLease:
     def apply(self) -> None:
         """Set this process's own environment (before rclpy.init) to the leased domain."""
         os.environ.update(self.env({}))
+
+    @contextmanager
+    def applied(self) -> Iterator["DomainLease"]:
+        """:meth:`apply` for the ``with`` block; this process's ROS environment variables are as before
+        afterwards."""
+        keys = ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOCALHOST_ONLY")
+        saved = {k: os.environ.get(k) for k in keys}
+        self.apply()
+        os.environ.pop("ROS_LOCALHOST_ONLY", None)
+        try:
+            yield self
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
 
     def release(self) -> None:
         if self._fd >= 0:

@@ -8,6 +8,8 @@ import signal
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
+from typing import Iterator
 
 import numpy as np
 import pytest
@@ -31,31 +33,56 @@ def _kill(p):
     p.wait(timeout=10)
 
 
-def test_lockstep_one_measurement_per_command_then_timeout_fault():
+@contextmanager
+def _fake_controller(*plant_args: str) -> Iterator[tuple]:
+    """A plant process with ``plant_args`` on a leased domain and, in this process, a node that can
+    answer it: yields (plant process, node, executor, actuator command publisher, hover input);
+    everything is cleaned up after."""
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
 
+    from quadmanip_msgs.msg import ActuatorCommand
+    from quadmanip_ros import topics
+
+    lease = acquire_domain()
+    plant = _start_plant(lease.env(), *plant_args)
+    try:
+        with lease.applied():
+            ctx = Context()
+            rclpy.init(context=ctx)
+            try:
+                node = Node("fake_controller", namespace=topics.NAMESPACE, context=ctx)
+                ex = SingleThreadedExecutor(context=ctx)
+                ex.add_node(node)
+                pub = node.create_publisher(ActuatorCommand, topics.ACTUATOR_CMD.name, topics.reliable())
+                yield plant, node, ex, pub, hover_input(Params.load())
+                node.destroy_node()
+            finally:
+                ctx.try_shutdown()
+    finally:
+        _kill(plant)
+        lease.release()
+
+
+def _spin_until_exit(plant, ex) -> str:
+    deadline = time.monotonic() + 60.0   # failure bound only
+    while plant.poll() is None and time.monotonic() < deadline:
+        ex.spin_once(timeout_sec=0.05)
+    for _ in range(20):                 # drain what is still in flight
+        ex.spin_once(timeout_sec=0.01)
+    return plant.stdout.read()
+
+
+def test_lockstep_one_measurement_per_command_then_timeout_fault():
     from quadmanip_msgs.msg import ActuatorCommand, Measurement
     from quadmanip_ros import convert, topics
 
-    lease = acquire_domain()
-    env = lease.env()
     answer_until = 150          # answer ticks 0..149, then go silent
     timeout_s = 1.0
-    plant = _start_plant(env, "-p", "duration:=0.5", "-p", f"command_timeout:={timeout_s}",
-                         "-p", "wait_for_subscribers:=1", "-p", "command_failsafe:=end")
-    saved = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
-    os.environ.update(ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"], ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-    ctx = Context()
-    rclpy.init(context=ctx)
-    try:
-        node = Node("fake_controller", namespace=topics.NAMESPACE, context=ctx)
-        ex = SingleThreadedExecutor(context=ctx)
-        ex.add_node(node)
-        u = hover_input(Params.load())
-        pub = node.create_publisher(ActuatorCommand, topics.ACTUATOR_CMD.name, topics.reliable())
+    with _fake_controller("-p", "duration:=0.5", "-p", f"command_timeout:={timeout_s}",
+                          "-p", "wait_for_subscribers:=1", "-p", "command_failsafe:=end") as (plant, node, ex, pub, u):
         ticks, silent_since = [], [None]
         cmd = ActuatorCommand()
 
@@ -67,55 +94,25 @@ def test_lockstep_one_measurement_per_command_then_timeout_fault():
                 silent_since[0] = time.monotonic()
 
         node.create_subscription(Measurement, topics.MEASUREMENT.name, on_meas, topics.reliable())
-        deadline = time.monotonic() + 60.0   # failure bound only
-        while plant.poll() is None and time.monotonic() < deadline:
-            ex.spin_once(timeout_sec=0.05)
-        for _ in range(20):                 # drain what is still in flight
-            ex.spin_once(timeout_sec=0.01)
+        out = _spin_until_exit(plant, ex)
         exited_at = time.monotonic()
-        out = plant.stdout.read()
         assert plant.returncode == 3, f"plant exit code {plant.returncode}, log:\n{out}"
         assert ticks == list(range(answer_until + 1)), "one measurement per tick, none without a command"
         assert "FAULT: no actuator command for tick 150" in out, out
         assert silent_since[0] is not None and exited_at - silent_since[0] < timeout_s + 5.0
-        node.destroy_node()
-    finally:
-        ctx.try_shutdown()
-        _kill(plant)
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-        lease.release()
 
 
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])
 def test_clock_topic_only_in_lockstep(clock):
     """The plant publishes sim time on /clock in lockstep, where the graph runs on it, and not in
     realtime, where every node runs on the system clock (the stamps carry t_k either way)."""
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.node import Node
     from rosgraph_msgs.msg import Clock
 
     from quadmanip_msgs.msg import ActuatorCommand, Measurement
     from quadmanip_ros import convert, topics
 
-    lease = acquire_domain()
-    env = lease.env()
-    plant = _start_plant(env, "-p", f"clock:={clock}", "-p", "duration:=0.3", "-p", "wait_for_subscribers:=1")
-    saved = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
-    os.environ.update(ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"], ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-    ctx = Context()
-    rclpy.init(context=ctx)
-    try:
-        node = Node("fake_controller", namespace=topics.NAMESPACE, context=ctx)
-        ex = SingleThreadedExecutor(context=ctx)
-        ex.add_node(node)
-        u = hover_input(Params.load())
-        pub = node.create_publisher(ActuatorCommand, topics.ACTUATOR_CMD.name, topics.reliable())
+    with _fake_controller("-p", f"clock:={clock}", "-p", "duration:=0.3",
+                          "-p", "wait_for_subscribers:=1") as (plant, node, ex, pub, u):
         stamps, clocks, publishers, last = [], [], [], [None]
         cmd = ActuatorCommand()
 
@@ -127,12 +124,7 @@ def test_clock_topic_only_in_lockstep(clock):
 
         node.create_subscription(Measurement, topics.MEASUREMENT.name, on_meas, topics.reliable())
         node.create_subscription(Clock, "/clock", lambda c: clocks.append(c), topics.reliable())
-        deadline = time.monotonic() + 60.0   # failure bound only
-        while plant.poll() is None and time.monotonic() < deadline:
-            ex.spin_once(timeout_sec=0.05)
-        for _ in range(20):
-            ex.spin_once(timeout_sec=0.01)
-        out = plant.stdout.read()
+        out = _spin_until_exit(plant, ex)
         assert plant.returncode is not None, out
         assert len(stamps) >= 100, out                   # the run flew and measured
         assert set(stamps) == {0}                        # stamp = t_k = k dt in both modes
@@ -141,13 +133,3 @@ def test_clock_topic_only_in_lockstep(clock):
             assert set(publishers) == {1}
         else:
             assert clocks == [] and set(publishers) == {0}
-        node.destroy_node()
-    finally:
-        ctx.try_shutdown()
-        _kill(plant)
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-        lease.release()
