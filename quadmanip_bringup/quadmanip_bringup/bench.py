@@ -34,6 +34,7 @@ import tempfile
 import time
 from typing import Any, Callable
 
+from .isolation import restore_environ
 from .scenario import ScenarioError, load
 
 SCHEMA = 2
@@ -490,11 +491,7 @@ def ros_run(scenario, deploy: str, workdir: pathlib.Path, record: bool = True, v
         shutil.rmtree(out, ignore_errors=True)
         return failed
     finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+        restore_environ(saved)
     logs = out / "logs"
     t_start, t_end = _plant_loop_window(logs)
     loop = t_end - t_start if t_start is not None and t_end is not None else None

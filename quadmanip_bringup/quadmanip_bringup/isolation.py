@@ -51,16 +51,21 @@ class DomainLease:
         try:
             yield self
         finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
+            restore_environ(saved)
 
     def release(self) -> None:
         if self._fd >= 0:
             os.close(self._fd)
             self._fd = -1
+
+
+def restore_environ(saved: dict[str, str | None]) -> None:
+    """Put this process's environment variables back as ``saved`` holds them (None: unset)."""
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
 
 
 def acquire_domain(preferred: int | None = None, rng: random.Random | None = None) -> DomainLease:
