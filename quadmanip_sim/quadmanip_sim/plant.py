@@ -48,11 +48,13 @@ from typing import Any, Mapping
 import numpy as np
 import pinocchio as pin
 
+from quadmanip_model import compiled
 from quadmanip_model.dynamics import Dynamics
 from quadmanip_model.environment import LinearContact, SurfaceContact, Wind
 from quadmanip_model.input_map import InputMap
 from quadmanip_model.kinematics import Kinematics, euler_rate_matrix_inv, zyx_from_rot
 
+from . import compiled_rhs
 from .actuators import Actuators
 from .events import Event, EventSchedule, ScenarioError, _fail
 from .integrator import RK4
@@ -387,6 +389,16 @@ class Plant:
                                      rng, NQ)
         self._forces = _Forces(self.dynamics, self.input_map, self.kinematics, self.actuators.u_applied)
         self._rk4 = RK4(NX)
+        # the compiled tick (compiled_rhs): same sums, one call; None = the Python path
+        self._tick_kernel: tuple | None = None
+        if compiled.enabled():
+            chain = compiled.ChainArrays.from_model(self.dynamics.model, self.dynamics.ee_frame_id)
+            self._tick_kernel = (chain.as_tuple(), compiled.workspace(NQ), np.zeros(compiled_rhs.P_SIZE),
+                                 np.zeros(2, dtype=np.int64))
+            ch, ws, P, counts = self._tick_kernel
+            # compile (first use on a machine, ~5 s) or load from numba's cache (~0.2 s) now, not
+            # at the first tick of a realtime flight: zero substeps integrate nothing
+            compiled_rhs.rk4_tick(ch, ws, P, np.zeros(NX), self.dt, 0, counts)
 
         # --- state and truth buffers ---
         self._x = np.zeros(NX)
@@ -475,12 +487,12 @@ class Plant:
         if f.switching:
             self._x_start[:] = self._x
             f.n_evals = f.n_active = 0
-        self._rk4.step(f, self._x, self.dt, self.substeps)
+        self._integrate(self.substeps)
         if f.switching and 0 < f.n_active < f.n_evals:
             # the contact switched on or off within the tick: the right-hand side is not smooth
             # there, so redo the tick with REFINE times the substeps (docs/deviations.md)
             self._x[:] = self._x_start
-            self._rk4.step(f, self._x, self.dt, self.substeps * REFINE)
+            self._integrate(self.substeps * REFINE)
             self.refined_ticks += 1
         if not np.isfinite(self._x).all():
             raise FloatingPointError(f'plant state not finite at tick {self._tick + 1}: {self._x}')
@@ -493,6 +505,27 @@ class Plant:
         if self.schedule.next_tick != -1 and self.schedule.next_tick <= self._tick:
             self._apply_events()
         self.sensor.draw()
+
+    @property
+    def compiled(self) -> bool:
+        """True when the tick is integrated by the compiled kernel (``compiled_rhs``), False for the
+        Python path (numba missing or ``QUADMANIP_COMPILED=0``)."""
+        return self._tick_kernel is not None
+
+    def _integrate(self, substeps: int) -> None:
+        """RK4 over one tick of the held inputs (compiled or Python; equal to round-off)."""
+        f = self._forces
+        if self._tick_kernel is None:
+            self._rk4.step(f, self._x, self.dt, substeps)
+            return
+        ch, ws, P, counts = self._tick_kernel
+        compiled_rhs.pack(f, P)
+        counts[:] = 0
+        compiled_rhs.rk4_tick(ch, ws, P, self._x, self.dt, substeps, counts)
+        self._rk4.evaluations += 4 * substeps
+        if f.switching:
+            f.n_evals += int(counts[0])
+            f.n_active += int(counts[1])
 
     def truth(self) -> Truth:
         """Ground truth at the current tick (see :class:`Truth`)."""

@@ -1,0 +1,347 @@
+"""Compiled (numba) rigid-body kernels for the serial chain of ``dynamics.build_model`` (eq:dyn_gen).
+
+Why: the plant integrates eq:dyn_gen with RK4, four right-hand sides per tick. Each is a handful of
+Pinocchio and numpy calls of 0.3-5 µs that cost more in Python call overhead than in arithmetic
+(docs/performance.md). These kernels compute the same quantities in one compiled call. Pinocchio stays
+the model: the arrays below are read off the ``pin.Model`` (joint placements, axes, spatial
+inertias, gravity, end-effector frame), and the tests hold every kernel equal to Pinocchio to
+round-off (tests/test_compiled.py).
+
+What is here:
+- ``ChainArrays.from_model(model, frame_id)``: the constant description of a serial chain of 1-DOF
+  prismatic/revolute joints about the joint-frame x, y or z axis (the only joints build_model uses).
+- ``aba(ch, q, dq, tau, ddq, ws)``: Featherstone's articulated-body algorithm, ddq = M^-1 (tau - C dq
+  - G), the same quantity as ``pin.aba`` (local joint frames, motion vectors [linear; angular]).
+- ``frame_jacobian(ch, q, p_e, R_e, J)``: end-effector placement and geometric Jacobian,
+  LOCAL_WORLD_ALIGNED (v_e = [dp_e; omega_e] in world axes = J dq), as
+  ``pin.computeFrameJacobian(..., LOCAL_WORLD_ALIGNED)``.
+
+Availability: ``AVAILABLE`` is False when numba cannot be imported; ``enabled()`` is False then, or
+when the environment sets ``QUADMANIP_COMPILED=0`` (the Python path, for A/B measurements). Callers
+keep their Python path and use these kernels only when ``enabled()``. Kernels are compiled on first
+call and cached on disk (numba ``cache=True``, next to this file).
+
+Units: SI throughout (m, rad, kg, N, N m, s).
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+try:  # numba is a pinned dependency (requirements.in); the Python path works without it
+    from numba import njit
+    AVAILABLE: bool = True
+except ImportError:  # pragma: no cover - exercised only on an environment without numba
+    AVAILABLE = False
+
+    def njit(*args, **kwargs):          # type: ignore[no-redef]
+        def wrap(fn):
+            return fn
+        return wrap(args[0]) if args and callable(args[0]) else wrap
+
+PRISMATIC: int = 0
+REVOLUTE: int = 1
+_JOINT_CODES = {'JointModelPX': (PRISMATIC, 0), 'JointModelPY': (PRISMATIC, 1),
+                'JointModelPZ': (PRISMATIC, 2), 'JointModelRX': (REVOLUTE, 0),
+                'JointModelRY': (REVOLUTE, 1), 'JointModelRZ': (REVOLUTE, 2)}
+
+
+def enabled() -> bool:
+    """True when the compiled kernels are to be used: numba importable and ``QUADMANIP_COMPILED`` not
+    '0' (any other value, or unset, means on)."""
+    return AVAILABLE and os.environ.get('QUADMANIP_COMPILED', '1').strip() != '0'
+
+
+@dataclass(frozen=True)
+class ChainArrays:
+    """Constant description of a serial chain (joint i's parent is joint i - 1, joint 0's the world).
+
+    Attributes (n joints):
+        jtype: (n,) int64, PRISMATIC or REVOLUTE.
+        jaxis: (n,) int64, 0/1/2 = x/y/z axis of the joint frame.
+        jR, jp: (n, 3, 3), (n, 3) placement of joint i's frame in its parent's at q_i = 0 [-, m].
+        inertia: (n, 6, 6) spatial inertia of the body on joint i in its frame, [linear; angular]
+            ordering (Pinocchio's ``Inertia.matrix()``) [kg, kg m, kg m^2].
+        gravity: (3,) gravity acceleration in world [m/s^2].
+        ee_joint: index (0-based) of the joint that carries the end-effector frame.
+        ee_R, ee_p: (3, 3), (3,) placement of the end-effector frame in that joint's frame [-, m].
+    """
+
+    jtype: np.ndarray
+    jaxis: np.ndarray
+    jR: np.ndarray
+    jp: np.ndarray
+    inertia: np.ndarray
+    gravity: np.ndarray
+    ee_joint: int
+    ee_R: np.ndarray
+    ee_p: np.ndarray
+
+    @classmethod
+    def from_model(cls, model, frame_id: int) -> 'ChainArrays':
+        """Read the chain off a Pinocchio ``Model``; ValueError for what the kernels cannot do (a joint
+        other than PX/PY/PZ/RX/RY/RZ, a branch, a nonzero linear part of the gravity's angular field)."""
+        n = model.njoints - 1
+        jtype = np.empty(n, dtype=np.int64)
+        jaxis = np.empty(n, dtype=np.int64)
+        jR = np.empty((n, 3, 3))
+        jp = np.empty((n, 3))
+        inertia = np.empty((n, 6, 6))
+        for i in range(1, model.njoints):
+            name = model.joints[i].shortname()
+            if name not in _JOINT_CODES:
+                raise ValueError(f'joint {model.names[i]!r} is a {name}: the compiled kernels handle '
+                                 f'only {sorted(_JOINT_CODES)}')
+            if model.parents[i] != i - 1:
+                raise ValueError(f'joint {model.names[i]!r} has parent {model.parents[i]}, not {i - 1}: '
+                                 'the compiled kernels handle a serial chain only')
+            jtype[i - 1], jaxis[i - 1] = _JOINT_CODES[name]
+            M = model.jointPlacements[i]
+            jR[i - 1] = M.rotation
+            jp[i - 1] = M.translation
+            inertia[i - 1] = model.inertias[i].matrix()
+        if np.any(model.gravity.angular != 0.0):
+            raise ValueError('gravity with an angular part: not handled by the compiled kernels')
+        frame = model.frames[frame_id]
+        return cls(jtype=jtype, jaxis=jaxis, jR=jR, jp=jp, inertia=inertia,
+                   gravity=np.array(model.gravity.linear, dtype=float),
+                   ee_joint=int(frame.parentJoint) - 1,
+                   ee_R=np.array(frame.placement.rotation, dtype=float),
+                   ee_p=np.array(frame.placement.translation, dtype=float))
+
+    def as_tuple(self) -> tuple:
+        """The arrays in the order the kernels take them (``ch`` argument)."""
+        return (self.jtype, self.jaxis, self.jR, self.jp, self.inertia, self.gravity,
+                self.ee_joint, self.ee_R, self.ee_p)
+
+
+def workspace(n: int) -> tuple:
+    """Work arrays for ``aba`` and ``frame_jacobian`` on an n-joint chain (``ws`` argument)."""
+    return (np.empty((n, 3, 3)), np.empty((n, 3)), np.empty((n, 6)), np.empty((n, 6)),
+            np.empty((n, 6, 6)), np.empty((n, 6)), np.empty((n, 6)), np.empty(n), np.empty(n),
+            np.empty((6, 6)), np.empty((6, 6)), np.empty(6), np.empty(6))
+
+
+# ------------------------------------------------------------------------------------------ kernels
+@njit(cache=True)
+def _joint_local(jtype, jaxis, jR, jp, i, qi, R, p):
+    """Placement (R, p) of joint i's frame in its parent's at coordinate qi."""
+    k = jaxis[i]
+    if jtype[i] == 0:       # prismatic: translation qi along axis k of the joint frame
+        for r in range(3):
+            for c in range(3):
+                R[r, c] = jR[i, r, c]
+            p[r] = jp[i, r] + jR[i, r, k] * qi
+    else:                   # revolute: rotation qi about axis k
+        cq = np.cos(qi)
+        sq = np.sin(qi)
+        a = (k + 1) % 3
+        b = (k + 2) % 3
+        for r in range(3):
+            # columns of jR @ Rot_k(qi): col k unchanged, col a = c*a + s*b, col b = -s*a + c*b
+            R[r, k] = jR[i, r, k]
+            R[r, a] = cq * jR[i, r, a] + sq * jR[i, r, b]
+            R[r, b] = -sq * jR[i, r, a] + cq * jR[i, r, b]
+            p[r] = jp[i, r]
+
+
+@njit(cache=True)
+def _act_inv(R, p, m, out):
+    """Motion m = [v; w] of the parent frame expressed in the child frame (R, p): w' = R^T w,
+    v' = R^T (v - p x w)."""
+    w0, w1, w2 = m[3], m[4], m[5]
+    v0 = m[0] - (p[1] * w2 - p[2] * w1)
+    v1 = m[1] - (p[2] * w0 - p[0] * w2)
+    v2 = m[2] - (p[0] * w1 - p[1] * w0)
+    for c in range(3):
+        out[c] = R[0, c] * v0 + R[1, c] * v1 + R[2, c] * v2
+        out[3 + c] = R[0, c] * w0 + R[1, c] * w1 + R[2, c] * w2
+
+
+@njit(cache=True)
+def _motion_to_child(R, p, X):
+    """6x6 X with m_child = X m_parent: [[R^T, -R^T [p]x], [0, R^T]]."""
+    for r in range(3):
+        for c in range(3):
+            X[r, c] = R[c, r]
+            X[3 + r, 3 + c] = R[c, r]
+            X[3 + r, c] = 0.0
+        # row r of -R^T [p]x: -(R^T)[r, :] @ [p]x ; [p]x = [[0,-p2,p1],[p2,0,-p0],[-p1,p0,0]]
+        t0, t1, t2 = R[0, r], R[1, r], R[2, r]
+        X[r, 3] = -(t1 * p[2] - t2 * p[1])
+        X[r, 4] = -(t2 * p[0] - t0 * p[2])
+        X[r, 5] = -(t0 * p[1] - t1 * p[0])
+
+
+@njit(cache=True)
+def aba(ch, q, dq, tau, ddq, ws):
+    """ddq (n,) = M(q)^-1 (tau - C(q, dq) dq - G(q)) by the articulated-body algorithm (pin.aba)."""
+    jtype, jaxis, jR, jp, I6, grav = ch[0], ch[1], ch[2], ch[3], ch[4], ch[5]
+    Rl, pl, v, c, Y, pa, U, D, u, X, T6, a, vp = ws
+    n = q.shape[0]
+    # pass 1: velocities, bias accelerations c_i = v_i x (S_i dq_i), bias forces p_i = v_i x* I_i v_i
+    for i in range(n):
+        _joint_local(jtype, jaxis, jR, jp, i, q[i], Rl[i], pl[i])
+        if i == 0:
+            for r in range(6):
+                vp[r] = 0.0
+        else:
+            for r in range(6):
+                vp[r] = v[i - 1, r]
+        _act_inv(Rl[i], pl[i], vp, v[i])
+        s = jaxis[i] + (0 if jtype[i] == 0 else 3)
+        v[i, s] += dq[i]
+        # vJ = e_s dq_i; v x vJ = [w x vJ_lin + v_lin x vJ_ang; w x vJ_ang]
+        vJl0 = vJl1 = vJl2 = 0.0
+        vJa0 = vJa1 = vJa2 = 0.0
+        if s == 0:
+            vJl0 = dq[i]
+        elif s == 1:
+            vJl1 = dq[i]
+        elif s == 2:
+            vJl2 = dq[i]
+        elif s == 3:
+            vJa0 = dq[i]
+        elif s == 4:
+            vJa1 = dq[i]
+        else:
+            vJa2 = dq[i]
+        l0, l1, l2, w0, w1, w2 = v[i, 0], v[i, 1], v[i, 2], v[i, 3], v[i, 4], v[i, 5]
+        c[i, 0] = (w1 * vJl2 - w2 * vJl1) + (l1 * vJa2 - l2 * vJa1)
+        c[i, 1] = (w2 * vJl0 - w0 * vJl2) + (l2 * vJa0 - l0 * vJa2)
+        c[i, 2] = (w0 * vJl1 - w1 * vJl0) + (l0 * vJa1 - l1 * vJa0)
+        c[i, 3] = w1 * vJa2 - w2 * vJa1
+        c[i, 4] = w2 * vJa0 - w0 * vJa2
+        c[i, 5] = w0 * vJa1 - w1 * vJa0
+        # h = I v ; p = v x* h = [w x h_lin; w x h_ang + v_lin x h_lin]
+        for r in range(6):
+            acc = 0.0
+            for k in range(6):
+                acc += I6[i, r, k] * v[i, k]
+            a[r] = acc
+            for k in range(6):
+                Y[i, r, k] = I6[i, r, k]
+        pa[i, 0] = w1 * a[2] - w2 * a[1]
+        pa[i, 1] = w2 * a[0] - w0 * a[2]
+        pa[i, 2] = w0 * a[1] - w1 * a[0]
+        pa[i, 3] = (w1 * a[5] - w2 * a[4]) + (l1 * a[2] - l2 * a[1])
+        pa[i, 4] = (w2 * a[3] - w0 * a[5]) + (l2 * a[0] - l0 * a[2])
+        pa[i, 5] = (w0 * a[4] - w1 * a[3]) + (l0 * a[1] - l1 * a[0])
+    # pass 2: articulated inertias and bias forces, leaf to root
+    for i in range(n - 1, -1, -1):
+        s = jaxis[i] + (0 if jtype[i] == 0 else 3)
+        for r in range(6):
+            U[i, r] = Y[i, r, s]
+        D[i] = U[i, s]
+        u[i] = tau[i] - pa[i, s]
+        if i == 0:
+            continue
+        inv = 1.0 / D[i]
+        # Ia = Y - U U^T / D (into T6); pa_i' = p + Ia c + U u / D (into a)
+        for r in range(6):
+            for k in range(6):
+                T6[r, k] = Y[i, r, k] - U[i, r] * U[i, k] * inv
+        for r in range(6):
+            acc = pa[i, r] + U[i, r] * u[i] * inv
+            for k in range(6):
+                acc += T6[r, k] * c[i, k]
+            a[r] = acc
+        _motion_to_child(Rl[i], pl[i], X)
+        # Y_parent += X^T Ia X ; p_parent += X^T pa'
+        for r in range(6):
+            for k in range(6):
+                acc = 0.0
+                for m in range(6):
+                    acc += T6[r, m] * X[m, k]
+                vp[k] = acc
+            for k in range(6):
+                v[i, k] = vp[k]        # row r of Ia X (v[i] is no longer needed)
+            for k in range(6):
+                X6 = X[r, k]
+                # contribution of row r of X^T ... accumulate (X^T)[k, r] * (Ia X)[r, :]
+                for m in range(6):
+                    Y[i - 1, k, m] += X6 * v[i, m]
+        for k in range(6):
+            acc = 0.0
+            for r in range(6):
+                acc += X[r, k] * a[r]
+            pa[i - 1, k] += acc
+    # pass 3: accelerations, root to leaf; a_0 = -gravity
+    for r in range(3):
+        vp[r] = -grav[r]
+        vp[3 + r] = 0.0
+    for i in range(n):
+        _act_inv(Rl[i], pl[i], vp, a)
+        for r in range(6):
+            a[r] += c[i, r]
+        s = jaxis[i] + (0 if jtype[i] == 0 else 3)
+        acc = u[i]
+        for r in range(6):
+            acc -= U[i, r] * a[r]
+        ddq[i] = acc / D[i]
+        a[s] += ddq[i]
+        for r in range(6):
+            vp[r] = a[r]
+
+
+@njit(cache=True)
+def frame_jacobian(ch, q, p_e, R_e, J, ws):
+    """End-effector placement (p_e (3,), R_e (3, 3), world) and its geometric Jacobian J (6, n),
+    LOCAL_WORLD_ALIGNED: rows [dp_e; omega_e] in world axes."""
+    jtype, jaxis, jR, jp = ch[0], ch[1], ch[2], ch[3]
+    ee_joint, ee_R, ee_p = ch[6], ch[7], ch[8]
+    Rl, pl = ws[0], ws[1]
+    oR = ws[4]          # (n, 6, 6) reused: [:, 0:3, 0:3] world rotations of the joint frames
+    op = ws[5]          # (n, 6) reused: [:, 0:3] world origins
+    n = q.shape[0]
+    for i in range(n):
+        _joint_local(jtype, jaxis, jR, jp, i, q[i], Rl[i], pl[i])
+        for r in range(3):
+            if i == 0:
+                op[i, r] = pl[i, r]
+                for k in range(3):
+                    oR[i, r, k] = Rl[i, r, k]
+            else:
+                acc = op[i - 1, r]
+                for m in range(3):
+                    acc += oR[i - 1, r, m] * pl[i, m]
+                op[i, r] = acc
+                for k in range(3):
+                    acc = 0.0
+                    for m in range(3):
+                        acc += oR[i - 1, r, m] * Rl[i, m, k]
+                    oR[i, r, k] = acc
+    j = ee_joint
+    for r in range(3):
+        acc = op[j, r]
+        for m in range(3):
+            acc += oR[j, r, m] * ee_p[m]
+        p_e[r] = acc
+        for k in range(3):
+            acc = 0.0
+            for m in range(3):
+                acc += oR[j, r, m] * ee_R[m, k]
+            R_e[r, k] = acc
+    for i in range(n):
+        for r in range(6):
+            J[r, i] = 0.0
+        if i > j:
+            continue
+        k = jaxis[i]
+        ax0, ax1, ax2 = oR[i, 0, k], oR[i, 1, k], oR[i, 2, k]
+        if jtype[i] == 0:
+            J[0, i] = ax0
+            J[1, i] = ax1
+            J[2, i] = ax2
+        else:
+            d0 = p_e[0] - op[i, 0]
+            d1 = p_e[1] - op[i, 1]
+            d2 = p_e[2] - op[i, 2]
+            J[0, i] = ax1 * d2 - ax2 * d1
+            J[1, i] = ax2 * d0 - ax0 * d2
+            J[2, i] = ax0 * d1 - ax1 * d0
+            J[3, i] = ax0
+            J[4, i] = ax1
+            J[5, i] = ax2

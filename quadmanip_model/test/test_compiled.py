@@ -1,0 +1,90 @@
+"""The compiled kernels (quadmanip_model.compiled) against Pinocchio, the model they are read off."""
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from quadmanip_model import compiled
+from quadmanip_model.dynamics import NQ, Dynamics
+from quadmanip_model.params import Params
+
+pytestmark = pytest.mark.skipif(not compiled.AVAILABLE, reason='numba not importable')
+
+
+@pytest.fixture(scope='module')
+def dyn() -> Dynamics:
+    return Dynamics(Params.load().robot)
+
+
+def _states(n: int, seed: int = 3):
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        q = rng.uniform(-np.pi, np.pi, NQ)
+        q[0:3] = rng.uniform(-2.0, 2.0, 3)
+        q[4] = rng.uniform(-1.3, 1.3)
+        yield q, rng.uniform(-3.0, 3.0, NQ), rng.uniform(-30.0, 30.0, NQ)
+
+
+@pytest.mark.parametrize('scale', [1.0, 1.1])
+def test_aba_equals_pinocchio(dyn, scale) -> None:
+    """ddq of the compiled ABA = pin.aba on random states, torques and a scaled model (every mass
+    and inertia x scale), to round-off relative to |ddq|."""
+    d = dyn.scaled(scale)
+    ch = compiled.ChainArrays.from_model(d.model, d.ee_frame_id).as_tuple()
+    ws = compiled.workspace(NQ)
+    ddq = np.empty(NQ)
+    for q, dq, tau in _states(100):
+        ref = pin.aba(d.model, d.data, q, dq, tau)
+        compiled.aba(ch, q, dq, tau, ddq, ws)
+        np.testing.assert_allclose(ddq, ref, rtol=0, atol=1e-12 * max(1.0, np.abs(ref).max()))
+
+
+def test_aba_solves_the_equations_of_motion(dyn) -> None:
+    """Physics, not only agreement: M ddq + C dq + G = tau (RNEA of the result), and at rest with
+    tau = G(q) the robot does not accelerate (the gravity fixed point)."""
+    ch = compiled.ChainArrays.from_model(dyn.model, dyn.ee_frame_id).as_tuple()
+    ws = compiled.workspace(NQ)
+    ddq = np.empty(NQ)
+    for q, dq, tau in _states(30, seed=5):
+        compiled.aba(ch, q, dq, tau, ddq, ws)
+        np.testing.assert_allclose(dyn.inverse(q, dq, ddq), tau, rtol=0, atol=1e-10)
+        compiled.aba(ch, q, np.zeros(NQ), dyn.gravity(q), ddq, ws)
+        np.testing.assert_allclose(ddq, 0.0, rtol=0, atol=1e-12)
+
+
+def test_frame_jacobian_equals_pinocchio(dyn) -> None:
+    """End-effector placement and LOCAL_WORLD_ALIGNED Jacobian = Pinocchio's."""
+    ch = compiled.ChainArrays.from_model(dyn.model, dyn.ee_frame_id).as_tuple()
+    ws = compiled.workspace(NQ)
+    p_e, R_e, J = np.empty(3), np.empty((3, 3)), np.empty((6, NQ))
+    for q, _, _ in _states(50, seed=7):
+        ref = pin.computeFrameJacobian(dyn.model, dyn.data, q, dyn.ee_frame_id,
+                                       pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        oMf = dyn.data.oMf[dyn.ee_frame_id]
+        compiled.frame_jacobian(ch, q, p_e, R_e, J, ws)
+        np.testing.assert_allclose(J, ref, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(p_e, oMf.translation, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(R_e, oMf.rotation, rtol=0, atol=1e-13)
+
+
+def test_chain_arrays_refuse_what_the_kernels_cannot_do() -> None:
+    """A free-flyer joint or a branch is refused with the joint named, not computed wrongly."""
+    m = pin.Model()
+    m.addJoint(0, pin.JointModelFreeFlyer(), pin.SE3.Identity(), 'floating')
+    with pytest.raises(ValueError, match="'floating'.*JointModelFreeFlyer"):
+        compiled.ChainArrays.from_model(m, 0)
+    m = pin.Model()
+    m.addJoint(0, pin.JointModelRX(), pin.SE3.Identity(), 'a')
+    m.addJoint(0, pin.JointModelRY(), pin.SE3.Identity(), 'b')
+    with pytest.raises(ValueError, match="'b' has parent 0"):
+        compiled.ChainArrays.from_model(m, 0)
+
+
+def test_enabled_follows_the_environment(monkeypatch) -> None:
+    monkeypatch.setenv('QUADMANIP_COMPILED', '0')
+    assert not compiled.enabled()
+    monkeypatch.setenv('QUADMANIP_COMPILED', '1')
+    assert compiled.enabled()
+    monkeypatch.delenv('QUADMANIP_COMPILED')
+    assert compiled.enabled()

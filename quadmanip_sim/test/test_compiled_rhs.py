@@ -1,0 +1,66 @@
+"""The compiled RK4 tick (quadmanip_sim.compiled_rhs) against the plant's Python path."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from quadmanip_model import compiled
+from quadmanip_sim.plant import Plant
+
+pytestmark = pytest.mark.skipif(not compiled.AVAILABLE, reason='numba not importable')
+
+CONTACTS = {
+    'environment.stiffness': [3.0, 2.0, 1.0, 0.5, 0.4, 0.3],
+    'environment.damping': [0.3, 0.2, 0.1, 0.05, 0.04, 0.03],
+    'environment.surface.point': [0.0, 0.0, 0.9], 'environment.surface.normal': [0.1, 0.0, 1.0],
+    'environment.surface.stiffness': 2000.0, 'environment.surface.damping': 5.0}
+
+
+def _pair(monkeypatch, params, scenario):
+    """The same plant twice: Python path, compiled path."""
+    out = []
+    for flag in ('0', '1'):
+        monkeypatch.setenv('QUADMANIP_COMPILED', flag)
+        out.append(Plant(params, dict(scenario), None))
+    assert not out[0].compiled and out[1].compiled
+    return out
+
+
+@pytest.mark.parametrize('kind', ['linear', 'surface', 'none'])
+@pytest.mark.parametrize('wind', [True, False])
+def test_compiled_tick_equals_python_tick(monkeypatch, params, kind, wind) -> None:
+    """Each tick from the same state and command gives the same next state (to round-off), with
+    gyroscopics, wind on or off, each contact model, the paper's uncertainty step (all inertias) and
+    the mass-matrix-only reading; the surface's switching ticks are refined alike."""
+    p = params.with_overrides({'environment.kind': kind, 'wind.enabled': wind, **CONTACTS})
+    events = [{'time': 0.1, 'kind': 'uncertainty', 'inertia_scale': 1.1, 'actuator_scale': 0.9},
+              {'time': 0.2, 'kind': 'uncertainty', 'inertia_mode': 'mass_matrix'}]
+    py, cc = _pair(monkeypatch, p, {'noise': False, 'events': events,
+                                    'dq0': [0.1, -0.1, -0.3, 0.2, 0.1, -0.1, 0.5, -0.3]})
+    rng = np.random.default_rng(11)
+    hover = py.hover_input()
+    worst = 0.0
+    for _ in range(300):
+        cc._x[:] = py._x          # one tick from the same state: no drift to hide or grow
+        u = hover * rng.uniform(0.9, 1.1, 6)
+        py.step(u)
+        cc.step(u)
+        worst = max(worst, float(np.max(np.abs(cc._x - py._x))))
+    assert worst < 1e-12
+    assert cc.refined_ticks == py.refined_ticks
+    assert cc.truth().inertia_mode == py.truth().inertia_mode == 'mass_matrix'
+    if kind == 'surface':
+        assert py.refined_ticks > 0           # the test did cross the surface
+
+
+def test_compiled_flight_stays_with_python_flight(monkeypatch, params) -> None:
+    """2 s of open-loop flight under a perturbed hover command, each path integrating its own state:
+    round-off differences do not grow past 1e-9 (the same number of right-hand sides, too)."""
+    p = params.with_overrides({'environment.kind': 'linear', **CONTACTS})
+    py, cc = _pair(monkeypatch, p, {'noise': False})
+    u = py.hover_input() * np.array([1.01, 0.99, 1.0, 1.0, 1.0, 1.0])
+    for _ in range(2000):
+        py.step(u)
+        cc.step(u)
+    np.testing.assert_allclose(cc._x, py._x, rtol=0, atol=1e-9)
+    assert cc._rk4.evaluations == py._rk4.evaluations
