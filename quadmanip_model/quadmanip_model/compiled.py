@@ -15,6 +15,9 @@ What is here:
 - ``frame_jacobian(ch, q, p_e, R_e, J)``: end-effector placement and geometric Jacobian,
   LOCAL_WORLD_ALIGNED (v_e = [dp_e; omega_e] in world axes = J dq), as
   ``pin.computeFrameJacobian(..., LOCAL_WORLD_ALIGNED)``.
+- ``kinematics_evaluate(buf, q, dq, L0, L1, L2, mode, singular_cos)``: ``Kinematics.evaluate`` (the
+  closed-form eq:pe .. eq:xedot pass of the controller) into the one flat buffer of a
+  ``KinematicState`` (``KINEMATIC_STATE_LAYOUT``), the same expressions in the same order.
 
 Availability: ``AVAILABLE`` is False when numba cannot be imported; ``enabled()`` is False then, or
 when the environment sets ``QUADMANIP_COMPILED=0`` (the Python path, for A/B measurements). Callers
@@ -25,6 +28,7 @@ Units: SI throughout (m, rad, kg, N, N m, s).
 """
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 
@@ -345,3 +349,193 @@ def frame_jacobian(ch, q, p_e, R_e, J, ws):
             J[3, i] = ax0
             J[4, i] = ax1
             J[5, i] = ax2
+
+
+# ------------------------------------------------------------------- kinematics (Kinematics.evaluate)
+#: layout of ``KinematicState``'s one flat buffer: (name, shape) in order (the kernel's offsets)
+KINEMATIC_STATE_LAYOUT = (
+    ('R_WB', (3, 3)), ('T_b', (3, 3)), ('dT_b', (3, 3)), ('p_BE', (3,)), ('r_WE', (3,)),
+    ('p_WE', (3,)), ('R_WE', (3, 3)), ('chi_e', (6,)), ('J_v', (6, 8)), ('J_zeta', (6, 6)),
+    ('J_sigma', (6, 2)), ('J_chi', (6, 8)), ('Q_e', (6, 6)), ('Q_e_inv', (6, 6)), ('v_e', (6,)),
+    ('dchi_e', (6,)), ('dJ_v', (6, 8)), ('dJ_zeta', (6, 6)), ('dJ_sigma', (6, 2)), ('dQ_e', (6, 6)))
+
+
+def _offsets() -> dict:
+    out, o = {}, 0
+    for name, shape in KINEMATIC_STATE_LAYOUT:
+        out[name] = o
+        o += int(np.prod(shape))
+    out['_size'] = o
+    return out
+
+
+_O = _offsets()
+KINEMATIC_STATE_SIZE: int = _O['_size']
+_RWB, _TB, _DTB, _PBE, _RWE_, _PWE, _RE = (_O['R_WB'], _O['T_b'], _O['dT_b'], _O['p_BE'], _O['r_WE'],
+                                          _O['p_WE'], _O['R_WE'])
+_CHI, _JV, _JZ, _JS, _JC = _O['chi_e'], _O['J_v'], _O['J_zeta'], _O['J_sigma'], _O['J_chi']
+_QE, _QEI, _VE, _DCHI = _O['Q_e'], _O['Q_e_inv'], _O['v_e'], _O['dchi_e']
+_DJV, _DJZ, _DJS, _DQE = _O['dJ_v'], _O['dJ_zeta'], _O['dJ_sigma'], _O['dQ_e']
+
+
+@njit(cache=True)
+def kinematics_evaluate(buf, q, dq, L0, L1, L2, mode, singular_cos):
+    """``Kinematics.evaluate`` into ``buf`` (KINEMATIC_STATE_LAYOUT): mode 0 pose and Jacobians,
+    1 also v_e and dchi_e, 2 also the time derivatives. The same expressions, in the same order, as
+    the Python method. Returns 1 (after chi_e, J_v, J_zeta, J_sigma and Q_e are written) when the ZYX
+    Euler-rate map of the end-effector is singular, else 0."""
+    psi, th, ph, t1, t2 = q[3], q[4], q[5], q[6], q[7]
+    cps, sps = math.cos(psi), math.sin(psi)
+    cth, sth = math.cos(th), math.sin(th)
+    cph, sph = math.cos(ph), math.sin(ph)
+    c1, s1, c2, s2 = math.cos(t1), math.sin(t1), math.cos(t2), math.sin(t2)
+    r00, r01, r02 = cps * cth, sph * sth * cps - sps * cph, sps * sph + cps * sth * cph
+    r10, r11, r12 = sps * cth, cps * cph + sps * sth * sph, sps * sth * cph - cps * sph
+    r20, r21, r22 = -sth, cth * sph, cth * cph
+    a = L1 + L2 * c2
+    px, py, pz = -L2 * s2, a * s1, -L0 - a * c1
+    rx = r00 * px + r01 * py + r02 * pz
+    ry = r10 * px + r11 * py + r12 * pz
+    rz = r20 * px + r21 * py + r22 * pz
+    b10, b20, b12, b22 = s1 * s2, -c1 * s2, -s1 * c2, c1 * c2
+    e0 = r00 * c2 + r01 * b10 + r02 * b20
+    e1 = r01 * c1 + r02 * s1
+    e2 = r00 * s2 + r01 * b12 + r02 * b22
+    e3 = r10 * c2 + r11 * b10 + r12 * b20
+    e4 = r11 * c1 + r12 * s1
+    e5 = r10 * s2 + r11 * b12 + r12 * b22
+    e6 = r20 * c2 + r21 * b10 + r22 * b20
+    e7 = r21 * c1 + r22 * s1
+    e8 = r20 * s2 + r21 * b12 + r22 * b22
+    R = (r00, r01, r02, r10, r11, r12, r20, r21, r22)
+    E = (e0, e1, e2, e3, e4, e5, e6, e7, e8)
+    for i in range(9):
+        buf[_RWB + i] = R[i]
+        buf[_RE + i] = E[i]
+    t02, t12 = cps * cth, sps * cth
+    T = (0.0, -sps, t02, 0.0, cps, t12, 1.0, 0.0, -sth)
+    for i in range(9):
+        buf[_TB + i] = T[i]
+    buf[_PBE], buf[_PBE + 1], buf[_PBE + 2] = px, py, pz
+    buf[_RWE_], buf[_RWE_ + 1], buf[_RWE_ + 2] = rx, ry, rz
+    pe0, pe1, pe2 = q[0] + rx, q[1] + ry, q[2] + rz
+    buf[_PWE], buf[_PWE + 1], buf[_PWE + 2] = pe0, pe1, pe2
+    # Kinematics._zyx
+    hh = math.hypot(e0, e3)
+    the = math.atan2(-e6, hh)
+    if hh < 1e-12:
+        pse = math.atan2(-e1, e4)
+        phe = 0.0
+    else:
+        pse = math.atan2(e3, e0)
+        phe = math.atan2(e7, e8)
+    buf[_CHI], buf[_CHI + 1], buf[_CHI + 2] = pe0, pe1, pe2
+    buf[_CHI + 3], buf[_CHI + 4], buf[_CHI + 5] = pse, the, phe
+    j10, j20 = a * c1, a * s1
+    k0, k1, k2 = -L2 * c2, -L2 * s1 * s2, L2 * c1 * s2
+    Jv = (1.0, 0.0, 0.0, -ry, cps * rz, t12 * rz + sth * ry,
+          r01 * j10 + r02 * j20, r00 * k0 + r01 * k1 + r02 * k2,
+          0.0, 1.0, 0.0, rx, sps * rz, -sth * rx - t02 * rz,
+          r11 * j10 + r12 * j20, r10 * k0 + r11 * k1 + r12 * k2,
+          0.0, 0.0, 1.0, 0.0, -sps * ry - cps * rx, t02 * ry - t12 * rx,
+          r21 * j10 + r22 * j20, r20 * k0 + r21 * k1 + r22 * k2,
+          0.0, 0.0, 0.0, 0.0, -sps, t02, r00, r01 * c1 + r02 * s1,
+          0.0, 0.0, 0.0, 0.0, cps, t12, r10, r11 * c1 + r12 * s1,
+          0.0, 0.0, 0.0, 1.0, 0.0, -sth, r20, r21 * c1 + r22 * s1)
+    for i in range(48):
+        buf[_JV + i] = Jv[i]
+    _take_cols(buf, _JV, _JZ, _JS)
+    cpe, spe, cte, ste = math.cos(pse), math.sin(pse), math.cos(the), math.sin(the)
+    Qe = (0.0, -spe, cpe * cte, 0.0, cpe, spe * cte, 1.0, 0.0, -ste)
+    for r in range(3):
+        for c in range(3):
+            buf[_QE + (3 + r) * 6 + 3 + c] = Qe[3 * r + c]
+    if abs(cte) < singular_cos:
+        return 1
+    tt = ste / cte
+    Ti = (cpe * tt, spe * tt, 1.0, -spe, cpe, 0.0, cpe / cte, spe / cte, 0.0)
+    for r in range(3):
+        for c in range(3):
+            buf[_QEI + (3 + r) * 6 + 3 + c] = Ti[3 * r + c]
+    for r in range(3):              # J_chi = [J_v[0:3]; T^-1 J_v[3:6]]
+        for j in range(8):
+            buf[_JC + r * 8 + j] = buf[_JV + r * 8 + j]
+            buf[_JC + (3 + r) * 8 + j] = (Ti[3 * r] * buf[_JV + 24 + j] + Ti[3 * r + 1] * buf[_JV + 32 + j]
+                                          + Ti[3 * r + 2] * buf[_JV + 40 + j])
+    if mode == 0:
+        return 0
+    for r in range(6):
+        acc = 0.0
+        acc2 = 0.0
+        for j in range(8):
+            acc += buf[_JV + r * 8 + j] * dq[j]
+            acc2 += buf[_JC + r * 8 + j] * dq[j]
+        buf[_VE + r] = acc
+        buf[_DCHI + r] = acc2
+    if mode == 1:
+        return 0
+    dpsi, dth, dph, d1, d2 = dq[3], dq[4], dq[5], dq[6], dq[7]
+    u01, u11 = -cps * dpsi, -sps * dpsi
+    u02 = -sps * cth * dpsi - cps * sth * dth
+    u12 = cps * cth * dpsi - sps * sth * dth
+    u22 = -cth * dth
+    dT = (0.0, u01, u02, 0.0, u11, u12, 0.0, 0.0, u22)
+    for i in range(9):
+        buf[_DTB + i] = dT[i]
+    m10 = -a * s1 * d1 - L2 * s2 * c1 * d2
+    m20 = a * c1 * d1 - L2 * s2 * s1 * d2
+    n0 = L2 * s2 * d2
+    n1 = -L2 * c1 * s2 * d1 - L2 * s1 * c2 * d2
+    n2 = -L2 * s1 * s2 * d1 + L2 * c1 * c2 * d2
+    w41, w51 = -s1 * d1, c1 * d1
+    wx = -sps * dth + t02 * dph
+    wy = cps * dth + t12 * dph
+    wz = dpsi - sth * dph
+    g00, g01, g02 = wy * r20 - wz * r10, wy * r21 - wz * r11, wy * r22 - wz * r12
+    g10, g11, g12 = wz * r00 - wx * r20, wz * r01 - wx * r21, wz * r02 - wx * r22
+    g20, g21, g22 = wx * r10 - wy * r00, wx * r11 - wy * r01, wx * r12 - wy * r02
+    vx, vy, vz = k0 * d2, j10 * d1 + k1 * d2, j20 * d1 + k2 * d2
+    drx = wy * rz - wz * ry + (r00 * vx + r01 * vy + r02 * vz)
+    dry = wz * rx - wx * rz + (r10 * vx + r11 * vy + r12 * vz)
+    drz = wx * ry - wy * rx + (r20 * vx + r21 * vy + r22 * vz)
+    dJ = (0.0, 0.0, 0.0, -dry, cps * drz + u11 * rz,
+          (t12 * drz + sth * dry) + (u12 * rz - u22 * ry),
+          (g01 * j10 + g02 * j20) + (r01 * m10 + r02 * m20),
+          (g00 * k0 + g01 * k1 + g02 * k2) + (r00 * n0 + r01 * n1 + r02 * n2),
+          0.0, 0.0, 0.0, drx, sps * drz - u01 * rz,
+          (-sth * drx - t02 * drz) + (u22 * rx - u02 * rz),
+          (g11 * j10 + g12 * j20) + (r11 * m10 + r12 * m20),
+          (g10 * k0 + g11 * k1 + g12 * k2) + (r10 * n0 + r11 * n1 + r12 * n2),
+          0.0, 0.0, 0.0, 0.0, (-sps * dry - cps * drx) + (u01 * ry - u11 * rx),
+          (t02 * dry - t12 * drx) + (u02 * ry - u12 * rx),
+          (g21 * j10 + g22 * j20) + (r21 * m10 + r22 * m20),
+          (g20 * k0 + g21 * k1 + g22 * k2) + (r20 * n0 + r21 * n1 + r22 * n2),
+          0.0, 0.0, 0.0, 0.0, u01, u02, g00, (g01 * c1 + g02 * s1) + (r01 * w41 + r02 * w51),
+          0.0, 0.0, 0.0, 0.0, u11, u12, g10, (g11 * c1 + g12 * s1) + (r11 * w41 + r12 * w51),
+          0.0, 0.0, 0.0, 0.0, 0.0, u22, g20, (g21 * c1 + g22 * s1) + (r21 * w41 + r22 * w51))
+    for i in range(48):
+        buf[_DJV + i] = dJ[i]
+    _take_cols(buf, _DJV, _DJZ, _DJS)
+    dc3, dc4 = buf[_DCHI + 3], buf[_DCHI + 4]
+    dQ = (0.0, -cpe * dc3, -spe * cte * dc3 - cpe * ste * dc4,
+          0.0, -spe * dc3, cpe * cte * dc3 - spe * ste * dc4,
+          0.0, 0.0, -cte * dc4)
+    for r in range(3):
+        for c in range(3):
+            buf[_DQE + (3 + r) * 6 + 3 + c] = dQ[3 * r + c]
+    return 0
+
+
+@njit(cache=True)
+def _take_cols(buf, src, dz, ds):
+    """zeta columns [0, 1, 2, 3, 6, 7] and sigma columns [4, 5] of the (6, 8) block at src."""
+    for r in range(6):
+        row = src + r * 8
+        buf[dz + r * 6 + 0] = buf[row + 0]
+        buf[dz + r * 6 + 1] = buf[row + 1]
+        buf[dz + r * 6 + 2] = buf[row + 2]
+        buf[dz + r * 6 + 3] = buf[row + 3]
+        buf[dz + r * 6 + 4] = buf[row + 6]
+        buf[dz + r * 6 + 5] = buf[row + 7]
+        buf[ds + r * 2 + 0] = buf[row + 4]
+        buf[ds + r * 2 + 1] = buf[row + 5]

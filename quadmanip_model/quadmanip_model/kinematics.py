@@ -22,6 +22,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 
+from . import compiled
 from .params import RobotParams
 
 __all__ = [
@@ -198,6 +199,12 @@ class Kinematics:
         self._rotors_B = robot.rotors.positions.copy()
         self._rotors_B.setflags(write=False)
         self._ws = KinematicState()     # work state of the convenience wrappers of evaluate()
+        self._compiled: bool = compiled.enabled()
+        """evaluate() runs the compiled kernel (compiled.kinematics_evaluate), equal to the Python
+        expressions to round-off; False: numba missing or QUADMANIP_COMPILED=0."""
+        self._zero8 = np.zeros(8)
+        if self._compiled:      # compile or load from numba's cache now, not at the first tick
+            self.evaluate(np.zeros(8), self._zero8, KinematicState())
 
     # ---- arm in the body frame (eq:vbeb) ------------------------------------------------------
     def p_eb(self, theta: np.ndarray) -> np.ndarray:
@@ -333,8 +340,27 @@ class Kinematics:
         ``out`` is passed. Raises ValueError at cos(theta_e) = 0 (eq:xedot singular).
 
         The formulas of the individual methods, evaluated on Python floats (equal to them to
-        round-off) and written into the state's arrays once each."""
+        round-off) and written into the state's arrays once each; by default in one compiled call
+        (``compiled.kinematics_evaluate``, the same expressions)."""
         s = KinematicState() if out is None else out
+        if self._compiled:
+            qa = q if type(q) is np.ndarray and q.dtype == np.float64 else np.asarray(q, dtype=np.float64)
+            if dq is None:
+                dqa, mode = self._zero8, 0
+            else:
+                dqa = dq if type(dq) is np.ndarray and dq.dtype == np.float64 else np.asarray(dq, dtype=np.float64)
+                mode = 2 if derivatives else 1
+            if compiled.kinematics_evaluate(s.buf, qa, dqa, self.L0, self.L1, self.L2, mode,
+                                            EULER_SINGULAR_COS):
+                the = float(s.chi_e[4])
+                raise ValueError(f'ZYX Euler-rate map singular at theta = {the!r} rad '
+                                 f'(cos theta = {math.cos(the):.3g})')
+            s.has_rates = dq is not None
+            return s
+        return self._evaluate_python(q, dq, s, derivatives)
+
+    def _evaluate_python(self, q, dq, s: 'KinematicState', derivatives: bool) -> 'KinematicState':
+        """``evaluate`` on Python floats (the path without numba; the reference of the kernel)."""
         (cps, sps, cth, sth, c1, s1, c2, s2, a), R, p, r, pe, e = self._pose(q)
         r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
         rx, ry, rz = r
@@ -540,25 +566,36 @@ class KinematicState:
     With rates: v_e, dchi_e, dT_b, dJ_v, dJ_zeta, dJ_sigma, dQ_e.
     """
 
+    R_WB: np.ndarray
+    T_b: np.ndarray
+    dT_b: np.ndarray
+    p_BE: np.ndarray
+    r_WE: np.ndarray
+    p_WE: np.ndarray
+    R_WE: np.ndarray
+    chi_e: np.ndarray
+    J_v: np.ndarray
+    J_zeta: np.ndarray
+    J_sigma: np.ndarray
+    J_chi: np.ndarray
+    Q_e: np.ndarray
+    Q_e_inv: np.ndarray
+    v_e: np.ndarray
+    dchi_e: np.ndarray
+    dJ_v: np.ndarray
+    dJ_zeta: np.ndarray
+    dJ_sigma: np.ndarray
+    dQ_e: np.ndarray
+
     def __init__(self) -> None:
-        self.R_WB = np.zeros((3, 3))
-        self.T_b = np.zeros((3, 3))
-        self.dT_b = np.zeros((3, 3))
-        self.p_BE = np.zeros(3)
-        self.r_WE = np.zeros(3)
-        self.p_WE = np.zeros(3)
-        self.R_WE = np.zeros((3, 3))
-        self.chi_e = np.zeros(6)
-        self.J_v = np.zeros((6, 8))
-        self.J_zeta = np.zeros((6, 6))
-        self.J_sigma = np.zeros((6, 2))
-        self.J_chi = np.zeros((6, 8))
-        self.Q_e = np.eye(6)
-        self.Q_e_inv = np.eye(6)
-        self.v_e = np.zeros(6)
-        self.dchi_e = np.zeros(6)
-        self.dJ_v = np.zeros((6, 8))
-        self.dJ_zeta = np.zeros((6, 6))
-        self.dJ_sigma = np.zeros((6, 2))
-        self.dQ_e = np.zeros((6, 6))
+        # every array is a view into one flat buffer (compiled.KINEMATIC_STATE_LAYOUT), so the
+        # compiled evaluate takes one argument for all of them
+        self.buf = np.zeros(compiled.KINEMATIC_STATE_SIZE)
+        o = 0
+        for name, shape in compiled.KINEMATIC_STATE_LAYOUT:
+            n = int(np.prod(shape))
+            setattr(self, name, self.buf[o:o + n].reshape(shape))
+            o += n
+        self.Q_e[:] = np.eye(6)
+        self.Q_e_inv[:] = np.eye(6)
         self.has_rates = False

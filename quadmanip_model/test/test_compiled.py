@@ -88,3 +88,33 @@ def test_enabled_follows_the_environment(monkeypatch) -> None:
     assert compiled.enabled()
     monkeypatch.delenv('QUADMANIP_COMPILED')
     assert compiled.enabled()
+
+
+@pytest.mark.parametrize('rates, derivatives', [(False, False), (True, False), (True, True)])
+def test_kinematics_evaluate_equals_the_python_expressions(rates, derivatives) -> None:
+    """The compiled Kinematics.evaluate writes every quantity of the state equal (to round-off) to
+    the Python expressions, whichever of the rates and derivatives are asked for."""
+    from quadmanip_model.kinematics import KinematicState, Kinematics
+    kin = Kinematics(Params.load().robot)
+    assert kin._compiled
+    a, b = KinematicState(), KinematicState()
+    for q, dq, _ in _states(100, seed=9):
+        d = dq if rates else None
+        kin.evaluate(q, d, a, derivatives=derivatives)
+        kin._evaluate_python(q, d, b, derivatives)
+        assert a.has_rates == b.has_rates == rates
+        np.testing.assert_allclose(a.buf, b.buf, rtol=0, atol=1e-13)
+
+
+def test_kinematics_evaluate_singular_raises_as_the_python_path() -> None:
+    """At theta_e = 90 deg both paths raise ValueError and leave the same chi_e behind."""
+    from quadmanip_model.kinematics import KinematicState, Kinematics
+    kin = Kinematics(Params.load().robot)
+    q = np.zeros(NQ)
+    q[4] = np.pi / 2                     # base pitch 90 deg, arm straight: theta_e = 90 deg
+    a, b = KinematicState(), KinematicState()
+    with pytest.raises(ValueError, match='singular'):
+        kin.evaluate(q, np.ones(NQ), a)
+    with pytest.raises(ValueError, match='singular'):
+        kin._evaluate_python(q, np.ones(NQ), b, True)
+    np.testing.assert_allclose(a.chi_e, b.chi_e, rtol=0, atol=1e-15)
