@@ -4,8 +4,8 @@ Writes ``bench/results/latest.json`` and ``bench/results/latest.md`` (keys: docs
 "Benchmark"). Parts, in this order, all on the paper scenario:
 
 1. in-process engine real-time factor (sim s per wall s), without and with recording (a BagWriter in
-   a temporary directory, every topic the engine records), and without recording on the plant's
-   Python path (``QUADMANIP_COMPILED=0``, the ratio of the compiled kernel);
+   a temporary directory, every topic the engine records), and without recording on the Python
+   path (``QUADMANIP_COMPILED=0``: no numba kernels; the ratio of the compiled ones);
 2. per-core compute per tick [µs]: one more recording engine run whose cores are wrapped by timers
    (instance attributes, so the cores compute exactly what they compute in the other runs); median,
    p90 and mean over the ticks after the estimator's warm-up (``estimation.warmup_time``, when the
@@ -316,8 +316,8 @@ VARIANTS = {
     "lean_local_nodefer": _variant("lean", _S, True, QUADMANIP_LOCAL_DEFER="0"),
     "lean_local_keep": _variant("lean", _S, True, QUADMANIP_LOCAL_DETACH="0"),
     "lean_local_bg": _variant("lean", _S, True, QUADMANIP_LOCAL_BACKGROUND="1"),
-    # the plant's RK4 tick in Python instead of the compiled kernel (quadmanip_sim.compiled_rhs)
-    "lean_local_pyplant": _variant("lean", _S, True, QUADMANIP_COMPILED="0"),
+    # no compiled (numba) kernels: the plant's RK4 tick and Kinematics.evaluate on the Python path
+    "lean_local_uncompiled": _variant("lean", _S, True, QUADMANIP_COMPILED="0"),
     "lean_local_split": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split"),
     "lean_local_split_spin": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split", QUADMANIP_SPIN_US="1000"),
 }
@@ -593,11 +593,11 @@ def run_bench(quick: bool = False, deploys=DEPLOY_ORDER, engine_duration: float 
         if engine:
             log(f"bench: engine, no recording ({engine_duration:g} s sim)")
             result["engine"] = {"no_record": engine_rtf(sc_engine, False, work)}
-            log(f"bench: engine, no recording, Python plant ({engine_duration:g} s sim)")
+            log(f"bench: engine, no recording, no compiled kernels ({engine_duration:g} s sim)")
             saved = {"QUADMANIP_COMPILED": os.environ.get("QUADMANIP_COMPILED")}
             os.environ["QUADMANIP_COMPILED"] = "0"
             try:
-                result["engine"]["no_record_python_plant"] = engine_rtf(sc_engine, False, work)
+                result["engine"]["no_record_uncompiled"] = engine_rtf(sc_engine, False, work)
             finally:
                 restore_environ(saved)
             log(f"bench: engine, recording ({engine_duration:g} s sim)")
@@ -746,10 +746,10 @@ def markdown(r: dict[str, Any]) -> str:
                   "|---|---|---|---|---|",
                   f"| no recording | {e['no_record']['sim_s']:g} | {e['no_record']['wall_s']:.2f} | "
                   f"{e['no_record']['real_time_factor']:.2f}x | >= {TARGETS['engine']:g}x |",
-                  *([f"| no recording, Python plant (`QUADMANIP_COMPILED=0`) | "
-                     f"{e['no_record_python_plant']['sim_s']:g} | {e['no_record_python_plant']['wall_s']:.2f} | "
-                     f"{e['no_record_python_plant']['real_time_factor']:.2f}x | |"]
-                    if "no_record_python_plant" in e else []),
+                  *([f"| no recording, no compiled kernels (`QUADMANIP_COMPILED=0`) | "
+                     f"{e['no_record_uncompiled']['sim_s']:g} | {e['no_record_uncompiled']['wall_s']:.2f} | "
+                     f"{e['no_record_uncompiled']['real_time_factor']:.2f}x | |"]
+                    if "no_record_uncompiled" in e else []),
                   f"| recording | {e['record']['sim_s']:g} | {e['record']['wall_s']:.2f} | "
                   f"{e['record']['real_time_factor']:.2f}x | |", ""]
     lock = r.get("lockstep") or {}
