@@ -96,7 +96,12 @@ except Exception:  # pragma: no cover - exercised only without scipy
     _dpotrf = None
     _dpotrs = None
 
+from quadmanip_model import compiled
+
+from . import compiled_ftrls
+
 ArrayLike = Union[float, Sequence[float], np.ndarray]
+_NO_RATE_SCALE = np.zeros(0)
 
 __all__ = ['FTRLS', 'adaptive_forgetting_factor']
 
@@ -225,6 +230,17 @@ class FTRLS:
         self.skipped = 0
         self.updates = 0
         self.last_skip_reason = ''
+        # update() in one compiled call (compiled_ftrls) unless numba is missing or switched off
+        self._compiled = compiled.enabled()
+        self._chol_n = np.zeros((ne, ne))      # candidate factor of the compiled path
+        self._x = np.empty(ne)
+        self._out = np.zeros(3)
+        if self._compiled:      # compile or load from numba's cache now (on scratch copies)
+            compiled_ftrls.update(np.zeros((self._n_rows, n_h)), np.zeros(self._n_rows), self.h.copy(),
+                                  self.R_inv.copy(), np.empty((ne, ne)), np.empty((ne, ne)),
+                                  np.empty((self._n_rows, ne)), np.empty(self._n_rows), np.empty(ne),
+                                  np.empty(ne), self.estimated, self._all, math.nan, self.eta_min,
+                                  self.gamma_g, True, 1.0, self.dt, 0.0, _NO_RATE_SCALE, 1e13, np.zeros(3))
 
     # ------------------------------------------------------------------ setup
     def _initial_information(self, R0_inv: ArrayLike) -> np.ndarray:
@@ -315,6 +331,25 @@ class FTRLS:
         return np.linalg.solve(L.T, np.linalg.solve(L, b))
 
     # ------------------------------------------------------------------ the update
+    def _update_compiled(self, Y: np.ndarray, tau: np.ndarray) -> bool:
+        """``update`` (no known force, the preallocated row count) by compiled_ftrls.update."""
+        code = compiled_ftrls.update(
+            Y, tau, self.h, self.R_inv, self._Pn, self._chol_n, self._Ye, self._r, self._g, self._x,
+            self.estimated, self._all, math.nan if self.fixed_eta is None else self.fixed_eta,
+            self.eta_min, self.gamma_g, self.mode == 'rate', self.forgetting_period, self.dt, self.floor,
+            _NO_RATE_SCALE if self.rate_scale is None else self.rate_scale, self.max_condition, self._out)
+        if code != compiled_ftrls.ACCEPTED:
+            return self._skip(compiled_ftrls.SKIP_REASONS[code])
+        self.R_inv, self._Pn = self._Pn, self.R_inv
+        self._chol, self._chol_n = self._chol_n, self._chol
+        self._chol_ok = True
+        eta, beta, rn2 = self._out.tolist()
+        self.forgetting_factor = eta
+        self.forgetting_rate = beta
+        self.residual_norm = math.sqrt(rn2)
+        self.updates += 1
+        return True
+
     def update(self, Y: np.ndarray, tau: np.ndarray, tau_known: Optional[np.ndarray] = None) -> bool:
         """One FTRLS step with regressor Y (m, n_h) and measured generalized force tau (m,).
 
@@ -325,6 +360,9 @@ class FTRLS:
         # -- input validation (cheap: a NaN/Inf anywhere makes the sum non-finite)
         if Y.ndim != 2 or Y.shape[1] != self.n_h or tau.shape != (Y.shape[0],):
             raise ValueError(f'FTRLS.update: Y {Y.shape}, tau {tau.shape}; expected (m, {self.n_h}), (m,)')
+        if (self._compiled and tau_known is None and Y.shape[0] == self._n_rows and Y.dtype == np.float64
+                and tau.dtype == np.float64):
+            return self._update_compiled(Y, tau)
         s = float(Y.sum()) + float(tau.sum())
         if tau_known is not None:
             s += float(tau_known.sum())

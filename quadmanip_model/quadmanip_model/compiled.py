@@ -539,3 +539,156 @@ def _take_cols(buf, src, dz, ds):
         buf[dz + r * 6 + 5] = buf[row + 7]
         buf[ds + r * 2 + 0] = buf[row + 4]
         buf[ds + r * 2 + 1] = buf[row + 5]
+
+
+# ------------------------------------------------------------------------- joint torque regressor
+@njit(cache=True)
+def joint_torque_regressor(ch, q, dq, ddq, Y, ws, Yb, F):
+    """Y (n, 10 n) with Y h = M ddq + C dq + G (h: the 10 dynamic parameters of each joint's body,
+    Pinocchio's ``Inertia.toDynamicParameters`` order [m, m c, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz],
+    I about the body frame origin), as ``pin.computeJointTorqueRegressor``. ``Yb``, ``F`` (6, 10)
+    scratch."""
+    jtype, jaxis, jR, jp, grav = ch[0], ch[1], ch[2], ch[3], ch[5]
+    Rl, pl, v, acc = ws[0], ws[1], ws[2], ws[3]
+    n = q.shape[0]
+    a = ws[11]
+    vp = ws[12]
+    # forward: body velocities v_i and spatial accelerations acc_i (a_0 = -gravity)
+    for i in range(n):
+        _joint_local(jtype, jaxis, jR, jp, i, q[i], Rl[i], pl[i])
+        if i == 0:
+            for r in range(6):
+                vp[r] = 0.0
+        else:
+            for r in range(6):
+                vp[r] = v[i - 1, r]
+        _act_inv(Rl[i], pl[i], vp, v[i])
+        s = jaxis[i] + (0 if jtype[i] == 0 else 3)
+        v[i, s] += dq[i]
+        if i == 0:
+            for r in range(3):
+                vp[r] = -grav[r]
+                vp[3 + r] = 0.0
+        else:
+            for r in range(6):
+                vp[r] = acc[i - 1, r]
+        _act_inv(Rl[i], pl[i], vp, a)
+        # + S ddq + v x (S dq)
+        a[s] += ddq[i]
+        vJ0 = vJ1 = vJ2 = vJ3 = vJ4 = vJ5 = 0.0
+        if s == 0:
+            vJ0 = dq[i]
+        elif s == 1:
+            vJ1 = dq[i]
+        elif s == 2:
+            vJ2 = dq[i]
+        elif s == 3:
+            vJ3 = dq[i]
+        elif s == 4:
+            vJ4 = dq[i]
+        else:
+            vJ5 = dq[i]
+        l0, l1, l2, w0, w1, w2 = v[i, 0], v[i, 1], v[i, 2], v[i, 3], v[i, 4], v[i, 5]
+        a[0] += (w1 * vJ2 - w2 * vJ1) + (l1 * vJ5 - l2 * vJ4)
+        a[1] += (w2 * vJ0 - w0 * vJ2) + (l2 * vJ3 - l0 * vJ5)
+        a[2] += (w0 * vJ1 - w1 * vJ0) + (l0 * vJ4 - l1 * vJ3)
+        a[3] += w1 * vJ5 - w2 * vJ4
+        a[4] += w2 * vJ3 - w0 * vJ5
+        a[5] += w0 * vJ4 - w1 * vJ3
+        for r in range(6):
+            acc[i, r] = a[r]
+    for r in range(n):
+        for c in range(10 * n):
+            Y[r, c] = 0.0
+    # each body: its spatial force as a linear map of its 10 parameters, then carried to the root
+    for b in range(n):
+        l0, l1, l2, w0, w1, w2 = v[b, 0], v[b, 1], v[b, 2], v[b, 3], v[b, 4], v[b, 5]
+        al0, al1, al2, aw0, aw1, aw2 = acc[b, 0], acc[b, 1], acc[b, 2], acc[b, 3], acc[b, 4], acc[b, 5]
+        # alpha = a_lin + w x v_lin: the classical acceleration of the frame origin
+        x0 = al0 + (w1 * l2 - w2 * l1)
+        x1 = al1 + (w2 * l0 - w0 * l2)
+        x2 = al2 + (w0 * l1 - w1 * l0)
+        for r in range(6):
+            for c in range(10):
+                Yb[r, c] = 0.0
+        # m: f = [alpha; 0]
+        Yb[0, 0], Yb[1, 0], Yb[2, 0] = x0, x1, x2
+        # m c: f_lin = ([aw]x + [w]x [w]x) mc, f_ang = -[alpha]x mc
+        ww = w0 * w0 + w1 * w1 + w2 * w2
+        # [w]x^2 = w w^T - |w|^2 I
+        Yb[0, 1] = w0 * w0 - ww
+        Yb[0, 2] = -aw2 + w0 * w1
+        Yb[0, 3] = aw1 + w0 * w2
+        Yb[1, 1] = aw2 + w1 * w0
+        Yb[1, 2] = w1 * w1 - ww
+        Yb[1, 3] = -aw0 + w1 * w2
+        Yb[2, 1] = -aw1 + w2 * w0
+        Yb[2, 2] = aw0 + w2 * w1
+        Yb[2, 3] = w2 * w2 - ww
+        Yb[3, 2], Yb[3, 3] = x2, -x1
+        Yb[4, 1], Yb[4, 3] = -x2, x0
+        Yb[5, 1], Yb[5, 2] = x1, -x0
+        # I: f_ang = L(aw) p + [w]x L(w) p, L(w) p = I w for p = [xx, xy, yy, xz, yz, zz]
+        # L(w) = [[w0, w1, 0, w2, 0, 0], [0, w0, w1, 0, w2, 0], [0, 0, 0, w0, w1, w2]]
+        Lw = ((w0, w1, 0.0, w2, 0.0, 0.0), (0.0, w0, w1, 0.0, w2, 0.0), (0.0, 0.0, 0.0, w0, w1, w2))
+        La = ((aw0, aw1, 0.0, aw2, 0.0, 0.0), (0.0, aw0, aw1, 0.0, aw2, 0.0), (0.0, 0.0, 0.0, aw0, aw1, aw2))
+        for c in range(6):
+            y0, y1, y2 = Lw[0][c], Lw[1][c], Lw[2][c]
+            Yb[3, 4 + c] = La[0][c] + (w1 * y2 - w2 * y1)
+            Yb[4, 4 + c] = La[1][c] + (w2 * y0 - w0 * y2)
+            Yb[5, 4 + c] = La[2][c] + (w0 * y1 - w1 * y0)
+        # carry to the root: at joint j, tau_j gets row s_j of the force in frame j
+        for r in range(6):
+            for c in range(10):
+                F[r, c] = Yb[r, c]
+        for j in range(b, -1, -1):
+            s = jaxis[j] + (0 if jtype[j] == 0 else 3)
+            for c in range(10):
+                Y[j, 10 * b + c] = F[s, c]
+            if j == 0:
+                break
+            R = Rl[j]
+            p = pl[j]
+            for c in range(10):     # f_p = R f, n_p = R n + p x f_p
+                f0 = R[0, 0] * F[0, c] + R[0, 1] * F[1, c] + R[0, 2] * F[2, c]
+                f1 = R[1, 0] * F[0, c] + R[1, 1] * F[1, c] + R[1, 2] * F[2, c]
+                f2 = R[2, 0] * F[0, c] + R[2, 1] * F[1, c] + R[2, 2] * F[2, c]
+                n0 = R[0, 0] * F[3, c] + R[0, 1] * F[4, c] + R[0, 2] * F[5, c] + (p[1] * f2 - p[2] * f1)
+                n1 = R[1, 0] * F[3, c] + R[1, 1] * F[4, c] + R[1, 2] * F[5, c] + (p[2] * f0 - p[0] * f2)
+                n2 = R[2, 0] * F[3, c] + R[2, 1] * F[4, c] + R[2, 2] * F[5, c] + (p[0] * f1 - p[1] * f0)
+                F[0, c], F[1, c], F[2, c], F[3, c], F[4, c], F[5, c] = f0, f1, f2, n0, n1, n2
+
+
+@njit(cache=True)
+def regressor_Y(ch, ws, q, dq, ddq, chi_e, dchi_e, cols, Y, Yfull, Yb, F, p_e, R_e, J):
+    """``Regressor.Y`` (eq:reg_tot) into Y (8, n_i + 16): [Y_i | J_chi^T diag(chi_e) | J_chi^T
+    diag(dchi_e) | Y_w], Y_i the columns ``cols`` of the joint torque regressor, J_chi as
+    ``regressor.ee_task_jacobian`` (no singularity guard, as there), Y_w of eq:Fwxy."""
+    n = q.shape[0]
+    joint_torque_regressor(ch, q, dq, ddq, Yfull, ws, Yb, F)
+    n_i = cols.shape[0]
+    for r in range(n):
+        for k in range(n_i):
+            Y[r, k] = Yfull[r, cols[k]]
+    frame_jacobian(ch, q, p_e, R_e, J, ws)
+    psi = math.atan2(R_e[1, 0], R_e[0, 0])
+    theta = math.atan2(-R_e[2, 0], math.hypot(R_e[0, 0], R_e[1, 0]))
+    sp, cp, st, ct = math.sin(psi), math.cos(psi), math.sin(theta), math.cos(theta)
+    t00, t01 = cp * st / ct, sp * st / ct
+    t20, t21 = cp / ct, sp / ct
+    for j in range(n):
+        w0, w1, w2 = J[3, j], J[4, j], J[5, j]
+        J[3, j] = t00 * w0 + t01 * w1 + w2
+        J[4, j] = -sp * w0 + cp * w1
+        J[5, j] = t20 * w0 + t21 * w1
+    for r in range(n):
+        for k in range(6):
+            Y[r, n_i + k] = J[k, r] * chi_e[k]
+            Y[r, n_i + 6 + k] = J[k, r] * dchi_e[k]
+        for k in range(4):
+            Y[r, n_i + 12 + k] = 0.0
+    z2 = q[2] * q[2]
+    Y[0, n_i + 12] = -z2 * math.sin(q[4])
+    Y[0, n_i + 13] = -z2 * math.cos(q[4])
+    Y[1, n_i + 14] = -z2 * math.sin(q[5])
+    Y[1, n_i + 15] = -z2 * math.cos(q[5])

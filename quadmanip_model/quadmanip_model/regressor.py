@@ -31,6 +31,7 @@ from typing import Any, Sequence
 import numpy as np
 import pinocchio as pin
 
+from . import compiled
 from .dynamics import BODY_JOINTS, NQ, Dynamics, ModelNumbers, body_inertias
 
 PARAM_NAMES: tuple[str, ...] = ('m', 'mcx', 'mcy', 'mcz', 'Ixx', 'Ixy', 'Iyy', 'Ixz', 'Iyz', 'Izz')
@@ -125,6 +126,11 @@ def ee_task_jacobian(dynamics: Dynamics, q: np.ndarray) -> tuple[np.ndarray, pin
     return J, oMf
 
 
+def _f64(v) -> np.ndarray:
+    """v as a float64 array (no copy when it is one)."""
+    return v if type(v) is np.ndarray and v.dtype == np.float64 else np.asarray(v, dtype=np.float64)
+
+
 class Regressor:
     """Regressor of eq:reg_tot, ``Y (8, n_h)``, column blocks ``[Y_i | Y_l | Y_w]``.
 
@@ -166,6 +172,18 @@ class Regressor:
         self.column_names: tuple[str, ...] = tuple(
             names_i + [f'S_c.{t}' for t in TASK_NAMES] + [f'D_c.{t}' for t in TASK_NAMES] + list(WIND_NAMES))
         self._Ye = np.zeros((6, 12))
+        # Y() in one compiled call (compiled.regressor_Y) unless numba is missing or switched off
+        self._kernel: tuple | None = None
+        if compiled.enabled():
+            ch = compiled.ChainArrays.from_model(self.dynamics.model, self.dynamics.ee_frame_id)
+            self._kernel = (ch.as_tuple(), compiled.workspace(NQ), self._cols.astype(np.int64),
+                            np.empty((NQ, 10 * NQ)), np.empty((6, 10)), np.empty((6, 10)), np.empty(3),
+                            np.empty((3, 3)), np.empty((6, NQ)))
+            # compile or load from the cache now, for a whole array and for a column block of a
+            # wider one (the estimator's layout), not at the first tick
+            z = np.zeros(NQ)
+            self.Y(z, z, z, np.zeros(6), np.zeros(6))
+            self.Y(z, z, z, np.zeros(6), np.zeros(6), out=np.zeros((NQ, self.n_h + 1))[:, :self.n_h])
 
     # --- blocks -----------------------------------------------------------------------------
     def Y_i(self, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray) -> np.ndarray:
@@ -206,6 +224,15 @@ class Regressor:
           out: np.ndarray | None = None) -> np.ndarray:
         """(8, n_h) regressor of eq:reg_tot; written into ``out`` (8, n_h) if given, which is returned."""
         Y = np.empty((NQ, self.n_h)) if out is None else out
+        k = self._kernel
+        if k is not None:
+            compiled.regressor_Y(k[0], k[1], _f64(q), _f64(dq), _f64(ddq), _f64(chi_e), _f64(dchi_e), k[2],
+                                 Y, k[3], k[4], k[5], k[6], k[7], k[8])
+            return Y
+        return self._Y_python(q, dq, ddq, chi_e, dchi_e, Y)
+
+    def _Y_python(self, q, dq, ddq, chi_e, dchi_e, Y: np.ndarray) -> np.ndarray:
+        """``Y`` through Pinocchio and numpy (the path without numba; the kernel's reference)."""
         model, data = self.dynamics.model, self.dynamics.data
         # computeJointTorqueRegressor runs forwardKinematics at q, so the frame Jacobian can reuse it.
         Yfull = pin.computeJointTorqueRegressor(model, data, q, dq, ddq)

@@ -118,3 +118,37 @@ def test_kinematics_evaluate_singular_raises_as_the_python_path() -> None:
     with pytest.raises(ValueError, match='singular'):
         kin._evaluate_python(q, np.ones(NQ), b, True)
     np.testing.assert_allclose(a.chi_e, b.chi_e, rtol=0, atol=1e-15)
+
+
+def test_joint_torque_regressor_equals_pinocchio(dyn) -> None:
+    """Y (8, 80) of the compiled regressor = pin.computeJointTorqueRegressor, and Y h = RNEA for
+    the model's own parameters (physics, not only agreement)."""
+    ch = compiled.ChainArrays.from_model(dyn.model, dyn.ee_frame_id).as_tuple()
+    ws = compiled.workspace(NQ)
+    Y, Yb, F = np.empty((NQ, 10 * NQ)), np.empty((6, 10)), np.empty((6, 10))
+    h = np.concatenate([dyn.model.inertias[j].toDynamicParameters() for j in range(1, NQ + 1)])
+    for q, dq, ddq in _states(50, seed=13):
+        ref = pin.computeJointTorqueRegressor(dyn.model, dyn.data, q, dq, ddq)
+        compiled.joint_torque_regressor(ch, q, dq, ddq, Y, ws, Yb, F)
+        np.testing.assert_allclose(Y, ref, rtol=0, atol=1e-12 * max(1.0, np.abs(ref).max()))
+        tau = dyn.inverse(q, dq, ddq)
+        np.testing.assert_allclose(Y @ h, tau, rtol=0, atol=1e-10 * max(1.0, np.abs(tau).max()))
+
+
+def test_regressor_Y_equals_the_python_path() -> None:
+    """Regressor.Y (eq:reg_tot) compiled = through Pinocchio and numpy, into a whole array and into
+    a column block of a wider one (the estimator's layout)."""
+    from quadmanip_model.regressor import Regressor
+    reg = Regressor(Params.load().robot)
+    assert reg._kernel is not None
+    rng = np.random.default_rng(17)
+    wide = np.full((NQ, reg.n_h + 1), 7.0)
+    ref = np.empty((NQ, reg.n_h))
+    for q, dq, ddq in _states(50, seed=19):
+        chi, dchi = rng.uniform(-1, 1, 6), rng.uniform(-1, 1, 6)
+        reg._Y_python(q, dq, ddq, chi, dchi, ref)
+        tol = 1e-13 * max(1.0, np.abs(ref).max())
+        np.testing.assert_allclose(reg.Y(q, dq, ddq, chi, dchi), ref, rtol=0, atol=tol)
+        reg.Y(q, dq, ddq, chi, dchi, out=wide[:, :reg.n_h])
+        np.testing.assert_allclose(wide[:, :reg.n_h], ref, rtol=0, atol=tol)
+        assert np.all(wide[:, reg.n_h] == 7.0)          # the column beside the block untouched

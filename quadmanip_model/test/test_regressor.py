@@ -86,8 +86,11 @@ def test_Y_h_reproduces_dynamics(params: Params, dyn: Dynamics, reg: Regressor) 
         tau = M @ ddq + C @ dq + G + tau_l + tau_w
         Y = reg.Y(q, dq, ddq, chi, dchi)
         np.testing.assert_allclose(Y @ h, tau, rtol=0, atol=1e-9 * np.abs(tau).max())
-        # blocks agree with the full regressor, and out= writes in place
-        np.testing.assert_array_equal(Y[:, reg.sl_i], reg.Y_i(q, dq, ddq))
+        # blocks agree with the full regressor, and out= writes in place; Y_i is Pinocchio's
+        # regressor and Y by default the compiled kernel (quadmanip_model.compiled), so equal to
+        # round-off rather than bit for bit
+        Yi = reg.Y_i(q, dq, ddq)
+        np.testing.assert_allclose(Y[:, reg.sl_i], Yi, rtol=0, atol=1e-13 * max(1.0, np.abs(Yi).max()))
         np.testing.assert_allclose(Y[:, reg.sl_l], reg.Y_l(q, chi, dchi), rtol=0, atol=1e-15)
         np.testing.assert_array_equal(Y[:, reg.sl_w], reg.Y_w(q))
         assert reg.Y(q, dq, ddq, chi, dchi, out=out) is out
