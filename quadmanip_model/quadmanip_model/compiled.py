@@ -22,7 +22,9 @@ What is here:
 Availability: ``AVAILABLE`` is False when numba cannot be imported; ``enabled()`` is False then, or
 when the environment sets ``QUADMANIP_COMPILED=0`` (the Python path, for A/B measurements). Callers
 keep their Python path and use these kernels only when ``enabled()``. Kernels are compiled on first
-call and cached on disk (numba ``cache=True``, next to this file).
+call and cached on disk (numba ``cache=True``, next to this file); each core calls its kernel once at
+construction, and ``./quadmanip`` fills the cache after a build (``quadmanip_bringup.warm_kernels``,
+~11 s cold), so no node compiles in its control loop.
 
 Units: SI throughout (m, rad, kg, N, N m, s).
 """

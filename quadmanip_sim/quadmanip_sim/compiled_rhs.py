@@ -224,22 +224,3 @@ def rk4_tick(ch, ws, P, x, h, substeps, counts):
         for i in range(m):
             x[i] += ((k2[i] + k3[i]) * 2.0 + k1[i] + k4[i]) * (hs / 6.0)
 
-
-def warm() -> bool:
-    """Compile the kernels into numba's on-disk cache (or load them from it) by building a plant of
-    the paper's parameter file; False when the compiled path is off."""
-    from quadmanip_model.params import Params
-
-    from .plant import Plant
-
-    return Plant(Params.load(), {'noise': False}, None).compiled
-
-
-if __name__ == '__main__':      # ./quadmanip runs this after a build that changed the kernels
-    import sys
-    import time
-
-    t0 = time.perf_counter()
-    on = warm()
-    print(f'plant kernels {"ready" if on else "off (numba missing or QUADMANIP_COMPILED=0)"} '
-          f'in {time.perf_counter() - t0:.1f} s', file=sys.stderr)
