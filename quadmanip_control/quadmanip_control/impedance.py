@@ -27,7 +27,10 @@ from typing import Any, Optional, Sequence
 import numpy as np
 from scipy.linalg import lapack as _lapack
 
+from quadmanip_model import compiled
 from quadmanip_model.kinematics import SIGMA_IDX, ZETA_IDX
+
+from . import compiled_qdd
 
 __all__ = ['ImpedanceLaw', 'TaskToJoint', 'wrap_angle', 'damped_solve']
 
@@ -68,6 +71,11 @@ class ImpedanceLaw:
         self.ddchi_des[:] = [S * ei + D * dei + dd - F for S, D, ei, dei, dd, F
                              in zip(self.S.tolist(), self.D.tolist(), e, de, _floats(ddchi_r), _floats(F_e_hat))]
         return self.ddchi_des
+
+
+def _all_f64(*arrays) -> bool:
+    """Every argument a float64 ndarray (what the compiled solve is compiled for)."""
+    return all(type(a) is np.ndarray and a.dtype == np.float64 for a in arrays)
 
 
 def _floats(v) -> list:
@@ -137,6 +145,13 @@ class TaskToJoint:
         self.s_min = float('nan')
         self._rhs = np.zeros(6)
         self._tmp = np.zeros(6)
+        self._x = np.zeros(6)
+        self._out = np.zeros(2)
+        self._compiled = compiled.enabled()
+        if self._compiled:      # compile or load from numba's cache now, not at the first tick
+            z6, z8 = np.zeros((6, 6)), np.zeros((6, 8))
+            compiled_qdd.solve(z8, z8, z6, z6, np.zeros(6), np.zeros(6), np.zeros(2), np.zeros(8), False,
+                               self.epsilon, np.zeros((6, 6)), np.zeros(6), np.zeros(6), np.zeros(2))
 
     def step(self, q: np.ndarray, dq: np.ndarray, ddchi_des: np.ndarray, dchi_r: np.ndarray,
              ddsigma: np.ndarray, dq_quadratic: Optional[np.ndarray] = None) -> np.ndarray:
@@ -163,6 +178,25 @@ class TaskToJoint:
         """eq:qdd_des from precomputed kinematics: J_v (6,8) = [J_zeta | J_sigma] in q order, its time
         derivative dJ_v (along dq_quadratic), Q_e and dQ_e (6,6)."""
         dqq = dq if dq_quadratic is None else dq_quadratic
+        rhs = self._rhs
+        if self._compiled and _all_f64(J_v, dJ_v, Q_e, dQ_e, ddchi_des, dchi_r, ddsigma, dqq):
+            o = self._out
+            compiled_qdd.solve(J_v, dJ_v, Q_e, dQ_e, ddchi_des, dchi_r, ddsigma, dqq,
+                               self.inversion == 'decoupled', self.epsilon, self.J_used, rhs, self._x, o)
+            singular, s_min = o[0] != 0.0, float(o[1])
+            x = self._x
+        else:
+            x, singular, s_min = self._solve_numpy(J_v, dJ_v, Q_e, dQ_e, ddchi_des, dchi_r, ddsigma, dqq)
+        self.singular = singular
+        self.s_min = s_min
+        if singular:
+            self.singular_count += 1
+        self.ddzeta_des[:] = x
+        return self.ddzeta_des
+
+    def _solve_numpy(self, J_v, dJ_v, Q_e, dQ_e, ddchi_des, dchi_r, ddsigma, dqq) -> tuple:
+        """eq:qdd_des in numpy and LAPACK (the path without numba; the kernel's reference):
+        (x, singular, s_min)."""
         rhs, tmp = self._rhs, self._tmp
         np.dot(Q_e, ddchi_des, out=rhs)
         rhs += np.dot(dQ_e, dchi_r, out=tmp)
@@ -172,10 +206,4 @@ class TaskToJoint:
         np.take(J_v, ZETA_IDX, axis=1, out=J)            # J_zeta
         if self.inversion == 'decoupled':
             J[0:3, 4:6] = 0.0
-        x, singular, s_min = damped_solve(J, rhs, self.epsilon)
-        self.singular = singular
-        self.s_min = s_min
-        if singular:
-            self.singular_count += 1
-        self.ddzeta_des[:] = x
-        return self.ddzeta_des
+        return damped_solve(J, rhs, self.epsilon)
