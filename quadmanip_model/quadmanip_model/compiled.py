@@ -182,6 +182,38 @@ def _motion_to_child(R, p, X):
 
 
 @njit(cache=True)
+def _velocity(jtype, jaxis, jR, jp, i, q, dq, Rl, pl, v, vp):
+    """Joint i: its placement (Rl[i], pl[i]) at q_i and the body velocity v[i] = X_i v[i-1] + S_i dq_i
+    (v[-1] = 0); returns s, the index of S_i's one nonzero entry in [linear; angular]."""
+    _joint_local(jtype, jaxis, jR, jp, i, q[i], Rl[i], pl[i])
+    for r in range(6):
+        vp[r] = 0.0 if i == 0 else v[i - 1, r]
+    _act_inv(Rl[i], pl[i], vp, v[i])
+    s = jaxis[i] + (0 if jtype[i] == 0 else 3)
+    v[i, s] += dq[i]
+    return s
+
+
+@njit(cache=True)
+def _add_cross_joint(v, s, dqi, out):
+    """out += v x (e_s dqi): the motion cross product of a body velocity v (6,) with its joint's
+    velocity S dq_i (the bias acceleration of a joint with constant S)."""
+    j0 = dqi if s == 0 else 0.0
+    j1 = dqi if s == 1 else 0.0
+    j2 = dqi if s == 2 else 0.0
+    j3 = dqi if s == 3 else 0.0
+    j4 = dqi if s == 4 else 0.0
+    j5 = dqi if s == 5 else 0.0
+    l0, l1, l2, w0, w1, w2 = v[0], v[1], v[2], v[3], v[4], v[5]
+    out[0] += (w1 * j2 - w2 * j1) + (l1 * j5 - l2 * j4)
+    out[1] += (w2 * j0 - w0 * j2) + (l2 * j3 - l0 * j5)
+    out[2] += (w0 * j1 - w1 * j0) + (l0 * j4 - l1 * j3)
+    out[3] += w1 * j5 - w2 * j4
+    out[4] += w2 * j3 - w0 * j5
+    out[5] += w0 * j4 - w1 * j3
+
+
+@njit(cache=True)
 def aba(ch, q, dq, tau, ddq, ws):
     """ddq (n,) = M(q)^-1 (tau - C(q, dq) dq - G(q)) by the articulated-body algorithm (pin.aba)."""
     jtype, jaxis, jR, jp, I6, grav = ch[0], ch[1], ch[2], ch[3], ch[4], ch[5]
@@ -189,38 +221,12 @@ def aba(ch, q, dq, tau, ddq, ws):
     n = q.shape[0]
     # pass 1: velocities, bias accelerations c_i = v_i x (S_i dq_i), bias forces p_i = v_i x* I_i v_i
     for i in range(n):
-        _joint_local(jtype, jaxis, jR, jp, i, q[i], Rl[i], pl[i])
-        if i == 0:
-            for r in range(6):
-                vp[r] = 0.0
-        else:
-            for r in range(6):
-                vp[r] = v[i - 1, r]
-        _act_inv(Rl[i], pl[i], vp, v[i])
+        _velocity(jtype, jaxis, jR, jp, i, q, dq, Rl, pl, v, vp)
         s = jaxis[i] + (0 if jtype[i] == 0 else 3)
-        v[i, s] += dq[i]
-        # vJ = e_s dq_i; v x vJ = [w x vJ_lin + v_lin x vJ_ang; w x vJ_ang]
-        vJl0 = vJl1 = vJl2 = 0.0
-        vJa0 = vJa1 = vJa2 = 0.0
-        if s == 0:
-            vJl0 = dq[i]
-        elif s == 1:
-            vJl1 = dq[i]
-        elif s == 2:
-            vJl2 = dq[i]
-        elif s == 3:
-            vJa0 = dq[i]
-        elif s == 4:
-            vJa1 = dq[i]
-        else:
-            vJa2 = dq[i]
+        for r in range(6):
+            c[i, r] = 0.0
+        _add_cross_joint(v[i], s, dq[i], c[i])
         l0, l1, l2, w0, w1, w2 = v[i, 0], v[i, 1], v[i, 2], v[i, 3], v[i, 4], v[i, 5]
-        c[i, 0] = (w1 * vJl2 - w2 * vJl1) + (l1 * vJa2 - l2 * vJa1)
-        c[i, 1] = (w2 * vJl0 - w0 * vJl2) + (l2 * vJa0 - l0 * vJa2)
-        c[i, 2] = (w0 * vJl1 - w1 * vJl0) + (l0 * vJa1 - l1 * vJa0)
-        c[i, 3] = w1 * vJa2 - w2 * vJa1
-        c[i, 4] = w2 * vJa0 - w0 * vJa2
-        c[i, 5] = w0 * vJa1 - w1 * vJa0
         # h = I v ; p = v x* h = [w x h_lin; w x h_ang + v_lin x h_lin]
         for r in range(6):
             acc = 0.0
@@ -557,16 +563,7 @@ def joint_torque_regressor(ch, q, dq, ddq, Y, ws, Yb, F):
     vp = ws[12]
     # forward: body velocities v_i and spatial accelerations acc_i (a_0 = -gravity)
     for i in range(n):
-        _joint_local(jtype, jaxis, jR, jp, i, q[i], Rl[i], pl[i])
-        if i == 0:
-            for r in range(6):
-                vp[r] = 0.0
-        else:
-            for r in range(6):
-                vp[r] = v[i - 1, r]
-        _act_inv(Rl[i], pl[i], vp, v[i])
-        s = jaxis[i] + (0 if jtype[i] == 0 else 3)
-        v[i, s] += dq[i]
+        s = _velocity(jtype, jaxis, jR, jp, i, q, dq, Rl, pl, v, vp)
         if i == 0:
             for r in range(3):
                 vp[r] = -grav[r]
@@ -575,28 +572,8 @@ def joint_torque_regressor(ch, q, dq, ddq, Y, ws, Yb, F):
             for r in range(6):
                 vp[r] = acc[i - 1, r]
         _act_inv(Rl[i], pl[i], vp, a)
-        # + S ddq + v x (S dq)
-        a[s] += ddq[i]
-        vJ0 = vJ1 = vJ2 = vJ3 = vJ4 = vJ5 = 0.0
-        if s == 0:
-            vJ0 = dq[i]
-        elif s == 1:
-            vJ1 = dq[i]
-        elif s == 2:
-            vJ2 = dq[i]
-        elif s == 3:
-            vJ3 = dq[i]
-        elif s == 4:
-            vJ4 = dq[i]
-        else:
-            vJ5 = dq[i]
-        l0, l1, l2, w0, w1, w2 = v[i, 0], v[i, 1], v[i, 2], v[i, 3], v[i, 4], v[i, 5]
-        a[0] += (w1 * vJ2 - w2 * vJ1) + (l1 * vJ5 - l2 * vJ4)
-        a[1] += (w2 * vJ0 - w0 * vJ2) + (l2 * vJ3 - l0 * vJ5)
-        a[2] += (w0 * vJ1 - w1 * vJ0) + (l0 * vJ4 - l1 * vJ3)
-        a[3] += w1 * vJ5 - w2 * vJ4
-        a[4] += w2 * vJ3 - w0 * vJ5
-        a[5] += w0 * vJ4 - w1 * vJ3
+        a[s] += ddq[i]                     # + S ddq + v x (S dq)
+        _add_cross_joint(v[i], s, dq[i], a)
         for r in range(6):
             acc[i, r] = a[r]
     for r in range(n):
