@@ -671,3 +671,27 @@ def regressor_Y(ch, ws, q, dq, ddq, chi_e, dchi_e, cols, Y, Yfull, Yb, F, p_e, R
     Y[0, n_i + 13] = -z2 * math.cos(q[4])
     Y[1, n_i + 14] = -z2 * math.sin(q[5])
     Y[1, n_i + 15] = -z2 * math.cos(q[5])
+
+
+# -------------------------------------------------------------------------------- input map B(q)
+@njit(cache=True)
+def input_matrix(PN, psi, theta, phi, B):
+    """B(q) = [R_b PN[0:3]; T_b^T R_b PN[3:6]; PN[6:8]] (8, 6) into B (``InputMap.B``, eq:dyn_gen
+    with B = H P N), R_b of eq:Rb and T_b of eq:Tb at (psi, theta, phi)."""
+    cps, sps = math.cos(psi), math.sin(psi)
+    cth, sth = math.cos(theta), math.sin(theta)
+    cph, sph = math.cos(phi), math.sin(phi)
+    R = ((cps * cth, sph * sth * cps - sps * cph, sps * sph + cps * sth * cph),
+         (sps * cth, cps * cph + sps * sth * sph, sps * sth * cph - cps * sph),
+         (-sth, cth * sph, cth * cph))
+    T = ((0.0, -sps, cps * cth), (0.0, cps, sps * cth), (1.0, 0.0, -sth))
+    M = np.empty((3, 3))
+    for r in range(3):          # M = T^T R
+        for c in range(3):
+            M[r, c] = T[0][r] * R[0][c] + T[1][r] * R[1][c] + T[2][r] * R[2][c]
+    for c in range(PN.shape[1]):
+        for r in range(3):
+            B[r, c] = R[r][0] * PN[0, c] + R[r][1] * PN[1, c] + R[r][2] * PN[2, c]
+            B[3 + r, c] = M[r, 0] * PN[3, c] + M[r, 1] * PN[4, c] + M[r, 2] * PN[5, c]
+        B[6, c] = PN[6, c]
+        B[7, c] = PN[7, c]

@@ -16,6 +16,7 @@ from typing import Optional, Union
 
 import numpy as np
 
+from . import compiled
 from .kinematics import _rot_zyx_into, _T_into
 from .params import ParameterError, Params, RobotParams
 
@@ -82,6 +83,10 @@ class InputMap:
         self._kf = robot.rotors.k_thrust.copy()
         self._R = np.empty((3, 3))
         self._T = np.empty((3, 3))
+        self._compiled = compiled.enabled()
+        """B() by the compiled kernel (compiled.input_matrix), equal to the numpy products to round-off."""
+        if self._compiled:      # compile or load from numba's cache now
+            compiled.input_matrix(self._PN, 0.0, 0.0, 0.0, np.empty((8, 6)))
 
     def _check_layout(self) -> None:
         """eq:N assumes the '+' layout with arm d; the file's rotor positions/spins must agree."""
@@ -107,6 +112,14 @@ class InputMap:
 
     def B(self, q: np.ndarray) -> np.ndarray:
         """B(q) (8,6): tau = B u, rows in q order (eq:dyn_gen with B = H P N)."""
+        if self._compiled:
+            B = np.empty((8, 6))
+            compiled.input_matrix(self._PN, float(q[3]), float(q[4]), float(q[5]), B)
+            return B
+        return self._B_numpy(q)
+
+    def _B_numpy(self, q: np.ndarray) -> np.ndarray:
+        """``B`` by numpy products (the path without numba; the kernel's reference)."""
         R = _rot_zyx_into(self._R, q[3], q[4], q[5])
         T = _T_into(self._T, q[3], q[4])
         PN = self._PN

@@ -152,3 +152,15 @@ def test_regressor_Y_equals_the_python_path() -> None:
         reg.Y(q, dq, ddq, chi, dchi, out=wide[:, :reg.n_h])
         np.testing.assert_allclose(wide[:, :reg.n_h], ref, rtol=0, atol=tol)
         assert np.all(wide[:, reg.n_h] == 7.0)          # the column beside the block untouched
+
+
+def test_input_matrix_equals_the_numpy_products() -> None:
+    """InputMap.B compiled = R_b PN, T_b^T R_b PN, PN by numpy, nominal and with an actuator loss."""
+    from quadmanip_model.input_map import InputMap
+    robot = Params.load().robot
+    for scale in (1.0, 0.9):
+        im = InputMap(robot, scale)
+        assert im._compiled
+        for q, _, _ in _states(50, seed=29):
+            ref = im._B_numpy(q)
+            np.testing.assert_allclose(im.B(q), ref, rtol=0, atol=1e-15 * max(1.0, np.abs(ref).max()))
