@@ -18,6 +18,7 @@ import math
 import numpy as np
 
 from quadmanip_model.compiled import aba, frame_jacobian, njit
+from quadmanip_model.environment import LinearContact, SurfaceContact
 
 # layout of the packed input vector
 P_WRENCH = 0          # [0:8] body wrench of the held input [F_B (N), M_B (N m), tau_m (N m)]
@@ -41,8 +42,6 @@ _SINGULAR_COS = 1e-9    # quadmanip_model.kinematics.EULER_SINGULAR_COS
 
 def pack(forces, P: np.ndarray) -> np.ndarray:
     """Write the held inputs of a ``plant._Forces`` into ``P`` (P_SIZE,) and return it."""
-    from quadmanip_model.environment import LinearContact, SurfaceContact
-
     P[P_WRENCH:P_WRENCH + 8] = forces._wB
     P[P_H] = forces._h
     if forces.wind is None:
