@@ -58,6 +58,7 @@ from typing import Any, Optional, Tuple
 
 import numpy as np
 
+from quadmanip_model.compiled import all_finite
 from quadmanip_model.filters import VelocityFilter
 from quadmanip_model.kinematics import SIGMA_IDX, ZETA_IDX
 from quadmanip_model.supervision import (STATUS_DAMPED, STATUS_ESTIMATE_STALE, STATUS_FAILSAFE_HOLD, STATUS_HOLD,
@@ -170,10 +171,10 @@ def _sanitize_q(q_meas: np.ndarray, q_last: np.ndarray, dq_hat: np.ndarray, dt: 
         np.multiply(dq_hat, dt, out=out)
         out += q_last
         return True
-    bad = ~np.isfinite(q)
-    if not bad.any():
+    if all_finite(q):
         out[:] = q
         return False
+    bad = ~np.isfinite(q)
     if not primed:
         raise ValueError('the first measurement after reset must be finite')
     out[:] = np.where(bad, q_last + dt * dq_hat, q)
@@ -351,7 +352,7 @@ class ImpedanceStage:
             try:
                 chi_r, dchi_r, ddchi_r = (np.asarray(r, dtype=float) for r in ref)
                 ok = (chi_r.shape == (6,) and dchi_r.shape == (6,) and ddchi_r.shape == (6,)
-                      and np.isfinite(chi_r).all() and np.isfinite(dchi_r).all() and np.isfinite(ddchi_r).all())
+                      and all_finite(chi_r) and all_finite(dchi_r) and all_finite(ddchi_r))
             except (TypeError, ValueError):
                 ok = False
             if ok:
@@ -366,7 +367,7 @@ class ImpedanceStage:
             F_used = self._F_zero
         elif F_e_hat is not None:
             F = np.asarray(F_e_hat, dtype=float)
-            if F.shape == (6,) and np.isfinite(F).all():
+            if F.shape == (6,) and all_finite(F):
                 self._F_good[:] = F
             else:
                 self._fault('F_e_hat not finite')
@@ -390,7 +391,7 @@ class ImpedanceStage:
                 self.ddsigma[:] = 0.0
             else:
                 dd = np.asarray(ddsigma, dtype=float)
-                self.ddsigma[:] = dd if (dd.shape == (2,) and np.isfinite(dd).all()) else 0.0
+                self.ddsigma[:] = dd if (dd.shape == (2,) and all_finite(dd)) else 0.0
         # one kinematics pass at (q_fb, dq_quad_fb): chi_e (eq:pe, eq:Re_cpct), J_v (eq:vediv, q order),
         # Q_e, Q_e^-1 (eq:xedot), dJ_v and dQ_e along the quadratic-term rate
         ks = self._ks
@@ -407,7 +408,7 @@ class ImpedanceStage:
         self.ddchi_des[:] = self.law.ddchi_des
         out = self.t2j.solve(ks.J_v, ks.dJ_v, ks.Q_e, ks.dQ_e, self.dq_fb,
                              self.ddchi_des, dchi_r, self.ddsigma, self.dq_quad_fb)       # eq:qdd_des
-        if np.isfinite(out).all():
+        if all_finite(out):
             self.ddzeta_des[:] = out
         else:
             self._fault('ddzeta_des not finite')
@@ -621,7 +622,7 @@ class DObStage:
         else:
             self.holding = False
             dd = np.asarray(ddzeta_des, dtype=float)
-        dd_ok = dd.shape == (6,) and bool(np.isfinite(dd).all())
+        dd_ok = dd.shape == (6,) and all_finite(dd)
         if dd_ok:
             tau_z = zd.command(dd)                                        # eq:tau (zeta)
             sig_r = self.sigma_ref.step(tau_z, float(q[3]))               # eq:sigmad
@@ -629,7 +630,7 @@ class DObStage:
             dds = self.pd.step(sig_rf, sigma, dsig)                       # eq:K_sig
             tau_s = sd.command(dds)                                       # eq:tau (sigma)
             u = self.alloc.step(q, tau_z, tau_s, B[2:8])                  # eq:ufinal
-            if np.isfinite(u).all():
+            if all_finite(u):
                 self.u[:] = u
                 self.u_safe[:] = u
             else:

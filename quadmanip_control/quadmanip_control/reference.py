@@ -30,6 +30,8 @@ from typing import Any, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
+from quadmanip_model.compiled import all_finite
+
 __all__ = ['DEFAULT_REFERENCE', 'HelixQuinticReference', 'ReferenceValidator', 'smoothstep5',
            'reference_from_scenario']
 
@@ -235,7 +237,7 @@ class ReferenceValidator:
     def _reason(self, chi: np.ndarray, dchi: np.ndarray, ddchi: np.ndarray) -> str:
         if chi.shape != (6,) or dchi.shape != (6,) or ddchi.shape != (6,):
             return 'shape'
-        if not (np.all(np.isfinite(chi)) and np.all(np.isfinite(dchi)) and np.all(np.isfinite(ddchi))):
+        if not (all_finite(chi) and all_finite(dchi) and all_finite(ddchi)):
             return 'not finite'
         if np.any(chi[0:3] < self.lo) or np.any(chi[0:3] > self.hi):
             return 'outside workspace'

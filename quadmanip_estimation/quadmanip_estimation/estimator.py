@@ -53,6 +53,7 @@ from typing import Any, Optional
 
 import numpy as np
 
+from quadmanip_model.compiled import all_finite
 from quadmanip_model.kinematics import Kinematics
 from quadmanip_model.regressor import Regressor
 
@@ -303,7 +304,7 @@ class ContactEstimator:
         tau_dis_hat (8) the DOb's disturbance estimate (needed for target "dob" only).
         Returns F_e_hat (6) (the preallocated array)."""
         cfg = self.cfg
-        if not (np.isfinite(q_meas).all() and np.isfinite(tau).all()):
+        if not (all_finite(q_meas) and all_finite(tau)):
             # the filters would be poisoned for ever: hold everything, count as a skipped update
             self.ftrls.skipped += 1
             self.ftrls.last_skip_reason = 'non-finite measurement'
@@ -313,7 +314,7 @@ class ContactEstimator:
         if cfg.target == 'applied':
             tgt = tau
         else:
-            if tau_dis_hat is None or not np.all(np.isfinite(tau_dis_hat)):
+            if tau_dis_hat is None or not all_finite(tau_dis_hat):
                 self.ftrls.skipped += 1
                 self.ftrls.last_skip_reason = 'tau_dis_hat missing or non-finite'
                 self.accepted = False

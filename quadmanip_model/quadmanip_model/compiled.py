@@ -695,3 +695,26 @@ def input_matrix(PN, psi, theta, phi, B):
             B[3 + r, c] = M[r, 0] * PN[3, c] + M[r, 1] * PN[4, c] + M[r, 2] * PN[5, c]
         B[6, c] = PN[6, c]
         B[7, c] = PN[7, c]
+
+
+# ----------------------------------------------------------------------------- the NaN policy check
+@njit(cache=True)
+def _finite_1d(a):
+    for i in range(a.shape[0]):
+        if not math.isfinite(a[i]):
+            return False
+    return True
+
+
+_FINITE = enabled()
+if _FINITE:                 # compile or load both layouts now (a whole vector, a strided view)
+    _finite_1d(np.zeros(2))
+    _finite_1d(np.zeros(4)[::2])
+
+
+def all_finite(a) -> bool:
+    """``bool(np.isfinite(a).all())`` (exactly), in one compiled call for a 1-D float64 array (the
+    per-tick NaN checks of the cores: ~0.4 µs instead of ~1.4); anything else goes to numpy."""
+    if _FINITE and type(a) is np.ndarray and a.ndim == 1 and a.dtype == np.float64:
+        return _finite_1d(a)
+    return bool(np.isfinite(a).all())

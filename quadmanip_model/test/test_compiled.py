@@ -164,3 +164,20 @@ def test_input_matrix_equals_the_numpy_products() -> None:
         for q, _, _ in _states(50, seed=29):
             ref = im._B_numpy(q)
             np.testing.assert_allclose(im.B(q), ref, rtol=0, atol=1e-15 * max(1.0, np.abs(ref).max()))
+
+
+def test_all_finite_is_numpys_check() -> None:
+    """all_finite(a) == np.isfinite(a).all() for vectors, strided views, NaN/inf anywhere, empty,
+    and (through numpy) other shapes and types."""
+    rng = np.random.default_rng(31)
+    cases = [np.zeros(0), np.ones(8), np.arange(12.0)[::3], np.zeros((2, 3)), np.arange(5), [1.0, 2.0]]
+    for bad in (np.nan, np.inf, -np.inf):
+        for i in range(6):
+            v = rng.normal(size=6)
+            v[i] = bad
+            cases += [v, np.concatenate([v, v])[::2]]
+        m = np.zeros((2, 3))
+        m[1, 2] = bad
+        cases.append(m)
+    for a in cases:
+        assert compiled.all_finite(a) is bool(np.isfinite(a).all()), a

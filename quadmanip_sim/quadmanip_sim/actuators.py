@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from quadmanip_model.compiled import all_finite
+
 NU: int = 6
 """Number of actuators."""
 
@@ -76,7 +78,7 @@ class Actuators:
         u = np.asarray(u, dtype=float)
         if u.shape != (NU,):
             raise ValueError(f'actuator command must have shape ({NU},), got {u.shape}')
-        if not np.all(np.isfinite(u)):
+        if not all_finite(u):
             raise ValueError(f'actuator command is not finite: {u}')
         self.u_command[:] = u
         np.less(u, self.lower, out=self._mask)

@@ -494,7 +494,7 @@ class Plant:
             self._x[:] = self._x_start
             self._integrate(self.substeps * REFINE)
             self.refined_ticks += 1
-        if not np.isfinite(self._x).all():
+        if not compiled.all_finite(self._x):
             raise FloatingPointError(f'plant state not finite at tick {self._tick + 1}: {self._x}')
         if abs(math.cos(self._x[4])) < 1e-3:
             raise FloatingPointError(f'pitch theta = {self._x[4]:.6f} rad at tick {self._tick + 1}: at the '
