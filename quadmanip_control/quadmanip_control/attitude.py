@@ -117,10 +117,12 @@ class ReferenceFilter:
         self.bandwidth = float(bandwidth)
         self.n = int(n)
         self.enabled = self.bandwidth > 0
-        self.y = np.zeros(self.n)
-        self.dy = np.zeros(self.n)
-        self.out = np.zeros(self.n)
-        self.dout = np.zeros(self.n)
+        #: the state and outputs [y, dy, out, dout] (4, n), one array (the compiled DOb stage takes it
+        #: as one argument); the attributes are views
+        self.buf = np.zeros((4, self.n))
+        self.y, self.dy, self.out, self.dout = self.buf
+        #: [a00, a01, a10, a11, b0, b1] of the exact ZOH step (zeros when disabled)
+        self.coef = np.zeros(6)
         if self.enabled:
             w = self.bandwidth
             Ac = np.array([[0.0, 1.0], [-w * w, -2.0 * w]])
@@ -132,6 +134,7 @@ class ReferenceFilter:
             self._A = E[:2, :2]
             self._B = E[:2, 2]
             self._coef = (*self._A.ravel().tolist(), *self._B.tolist())   # a00, a01, a10, a11, b0, b1
+            self.coef[:] = self._coef
 
     def reset(self, y0: np.ndarray) -> None:
         self.y[:] = y0

@@ -58,12 +58,14 @@ from typing import Any, Optional, Tuple
 
 import numpy as np
 
+from quadmanip_model import compiled
 from quadmanip_model.compiled import all_finite
 from quadmanip_model.filters import VelocityFilter
 from quadmanip_model.kinematics import SIGMA_IDX, ZETA_IDX
 from quadmanip_model.supervision import (STATUS_DAMPED, STATUS_ESTIMATE_STALE, STATUS_FAILSAFE_HOLD, STATUS_HOLD,
                                          STATUS_MEASUREMENT_STALE, STATUS_REFERENCE_STALE)
 
+from . import compiled_dob as _compiled_dob
 from .allocation import Allocator
 from .attitude import AttitudePD, ReferenceFilter, SigmaReference
 from .dob import DOb
@@ -499,6 +501,37 @@ class DObStage:
         self.last_fault = ''
         self.status = 0
         self._primed = False
+        #: the compiled normal tick (compiled_dob.tick) over the cores' own state arrays; None: the
+        #: Python path only (numba missing or QUADMANIP_COMPILED=0)
+        self._kernel_args: Optional[tuple] = None
+        if compiled.enabled() and getattr(input_map, '_compiled', False):
+            self._kernel_args = self._bind_kernel()
+            self._warm_kernel()
+
+    def _bind_kernel(self) -> tuple:
+        """The arrays compiled_dob.tick works on, after q and ddzeta_des: the cores' state itself."""
+        sr, rf, pd, al = self.sigma_ref, self.ref_filter, self.pd, self.alloc
+        return (self.input_map._PN, np.zeros((8, 6)), self.zeta_dob.buf, self.zeta_dob.coef,
+                self.sigma_dob.buf, self.sigma_dob.coef, rf.buf, rf.coef, rf.enabled, sr.min_thrust,
+                0.0 if sr.max_tilt is None else sr.max_tilt, pd.kp, pd.kd, pd.ddsigma_des, sr.sigma_r,
+                al.u, al.would_clip_low, al.would_clip_high, al.saturated, self.u_min, self.u_max,
+                self.u, self.u_safe, self._u_sat, self.tau, self.tau_cmd, self.tau_dis_hat, self.dq_hat,
+                self._zt, np.zeros((6, 6)), np.zeros(6))
+
+    def _warm_kernel(self) -> None:
+        """Compile or load compiled_dob.tick now (never in a tick), on copies of the state."""
+        args = tuple(a.copy() if isinstance(a, np.ndarray) else a for a in self._kernel_args)
+        _compiled_dob.tick(np.zeros(8), np.zeros(6), *args)
+
+    def _count_kernel_flags(self, flags: int) -> None:
+        if flags & _compiled_dob.THRUST_FLOOR:
+            self.sigma_ref.thrust_floor_count += 1
+        if flags & _compiled_dob.TILT_LIMIT:
+            self.sigma_ref.tilt_limit_count += 1
+        if flags & _compiled_dob.SINGULAR:
+            self.alloc.singular_count += 1
+        if flags & _compiled_dob.U_NOT_FINITE:
+            self._fault('u not finite (B6 singular or non-finite tau)')
 
     @property
     def primed(self) -> bool:
@@ -609,9 +642,18 @@ class DObStage:
             self._fault('q_meas not finite')
         q = self.q
         self.q_last[:] = q
+        zd, sd = self.zeta_dob, self.sigma_dob
+        if ddzeta_des is not None and self._kernel_args is not None and zd._vf._primed and sd._vf._primed:
+            dd = np.asarray(ddzeta_des, dtype=float)
+            if dd.shape == (6,) and all_finite(dd):          # the normal tick, in one compiled call
+                self.holding = False
+                flags = _compiled_dob.tick(q, dd, *self._kernel_args)
+                if flags:
+                    self._count_kernel_flags(flags)
+                self.status = STATUS_HOLD if self.faults != faults0 else 0
+                return self.u, self.tau, self.tau_dis_hat
         zeta = q[ZETA_IDX]
         sigma = q[SIGMA_IDX]
-        zd, sd = self.zeta_dob, self.sigma_dob
         B = self.input_map.B(q)                    # B(q) of this tick: allocation and delivered tau
         self.dq_hat[ZETA_IDX] = zd.observe(zeta)
         dsig = sd.observe(sigma)

@@ -35,7 +35,14 @@ import numpy as np
 
 from quadmanip_model.filters import LowPass, VelocityFilter
 
-__all__ = ['DOb', 'check_bandwidth_condition', 'bandwidth_ratio']
+__all__ = ['DOb', 'check_bandwidth_condition', 'bandwidth_ratio', 'BUF_ROWS', 'COEF_ROWS']
+
+#: rows of ``DOb.buf``: the velocity filter's [v, q_prev], the low-pass z, w_prev, q_last, dq_hat,
+#: tau_dis_hat, tau, M_n g dq_hat
+BUF_ROWS = ('vf_v', 'vf_q_prev', 'z', 'w_prev', 'q_last', 'dq_hat', 'tau_dis_hat', 'tau', 'Mng_dq_hat')
+#: rows of ``DOb.coef``: the velocity filter's pole a_v and gain (1 - a_v)/dt, the low-pass pole a and
+#: 1 - a, M_n, M_n g
+COEF_ROWS = ('vf_a', 'vf_gain', 'lp_a', 'lp_b', 'Mn', 'Mng')
 
 #: Relative tolerance of the eq:gi_gv check (so that g exactly at the bound passes).
 GI_GV_RTOL = 1e-9
@@ -124,16 +131,22 @@ class DOb:
         self.alpha: Optional[np.ndarray] = None
         if plant_inertia is not None:
             self.alpha = check_bandwidth_condition(self.Mn, self.g, self.gv, plant_inertia, self.names)
-        self._vf = VelocityFilter(self.gv, self.dt)
-        self._lp = LowPass(self.g, self.dt)
+        #: every per-tick array of this observer, one row each (``BUF_ROWS``), so that a compiled
+        #: stage (``compiled_dob``) takes the whole state as one argument; the attributes below are
+        #: views of it
+        self.buf = np.zeros((len(BUF_ROWS), self.n))
+        self._vf = VelocityFilter(self.gv, self.dt, out=self.buf[0:2])
+        self._lp = LowPass(self.g, self.dt, out=self.buf[2])
         self._Mng = self.Mn * self.g
         self.z = self._lp.output                 # low-pass state (view)
-        self.w_prev = np.zeros(self.n)           # low-pass input of the previous tick
-        self.q_last = np.zeros(self.n)           # last position sample
-        self.dq_hat = np.zeros(self.n)           # velocity estimate of this tick
-        self.tau_dis_hat = np.zeros(self.n)      # disturbance estimate of this tick
-        self.tau = np.zeros(self.n)              # command of this tick
-        self._tmp = np.zeros(self.n)
+        self.w_prev = self.buf[3]                # low-pass input of the previous tick
+        self.q_last = self.buf[4]                # last position sample
+        self.dq_hat = self.buf[5]                # velocity estimate of this tick
+        self.tau_dis_hat = self.buf[6]           # disturbance estimate of this tick
+        self.tau = self.buf[7]                   # command of this tick
+        self._tmp = self.buf[8]                  # M_n g dq_hat of this tick
+        #: the constants per axis, rows ``COEF_ROWS`` (read by the compiled stage)
+        self.coef = np.array([self._vf.a, self._vf._gain, self._lp.a, self._lp.b, self.Mn, self._Mng])
         self._observed = False
         self.reset(None)
 

@@ -90,5 +90,8 @@ def test_outputs_for_the_estimator(ctrl, hover_q):
     ref = _ref(ctrl, hover_q)
     ctrl.step(hover_q, ref)
     tau = ctrl.dob.tau
-    np.testing.assert_allclose(tau, ctrl.input_map.B(hover_q) @ np.clip(ctrl.dob.u, ctrl.dob.u_min, ctrl.dob.u_max))
+    expected = ctrl.input_map.B(hover_q) @ np.clip(ctrl.dob.u, ctrl.dob.u_min, ctrl.dob.u_max)
+    # to round-off of the largest component: the compiled stage sums B sat(u) in its own order, so a
+    # component that is zero in exact arithmetic comes out as +-1e-17 either way
+    np.testing.assert_allclose(tau, expected, rtol=1e-12, atol=1e-14 * np.abs(expected).max())
     assert ctrl.dob.tau_dis_hat.shape == (8,)

@@ -27,6 +27,17 @@ def _bandwidth(bandwidth, n: Optional[int]) -> np.ndarray:
     return g.copy()
 
 
+def _storage(out: Optional[np.ndarray], shape: tuple, what: str) -> np.ndarray:
+    """A zeroed float64 C-contiguous state array of ``shape``: a new one, or the caller's ``out``."""
+    if out is None:
+        return np.zeros(shape)
+    if not (isinstance(out, np.ndarray) and out.dtype == np.float64 and out.shape == shape
+            and out.flags.c_contiguous and out.flags.writeable):
+        raise ValueError(f'{what}: expected a writeable C-contiguous float64 array of shape {shape}')
+    out[...] = 0.0
+    return out
+
+
 def _period(dt) -> float:
     dt = float(dt)
     if not (np.isfinite(dt) and dt > 0):
@@ -42,13 +53,14 @@ class LowPass:
     1 - exp(-g k dt) after k steps, exactly. ``output`` is the current y.
     """
 
-    def __init__(self, bandwidth, dt: float, n: Optional[int] = None) -> None:
+    def __init__(self, bandwidth, dt: float, n: Optional[int] = None, out: Optional[np.ndarray] = None) -> None:
         self.bandwidth = _bandwidth(bandwidth, n)
         self.dt = _period(dt)
         self.n = self.bandwidth.shape[0]
         self.a = np.exp(-self.bandwidth * self.dt)
         self.b = 1.0 - self.a
-        self.output = np.zeros(self.n)
+        #: the state y; ``out``: a caller's (n,) float64 array to hold it (an owner's state buffer)
+        self.output = _storage(out, (self.n,), 'LowPass out')
 
     def reset(self, y0=0.0) -> None:
         """Set the state y (scalar or (n,))."""
@@ -72,14 +84,16 @@ class VelocityFilter:
     (exact from the first sample if reset with the slope). ``step(q_k)`` returns v_k.
     """
 
-    def __init__(self, bandwidth, dt: float, n: Optional[int] = None) -> None:
+    def __init__(self, bandwidth, dt: float, n: Optional[int] = None, out: Optional[np.ndarray] = None) -> None:
         self.bandwidth = _bandwidth(bandwidth, n)
         self.dt = _period(dt)
         self.n = self.bandwidth.shape[0]
         self.a = np.exp(-self.bandwidth * self.dt)
         self._gain = (1.0 - self.a) / self.dt
-        self.output = np.zeros(self.n)
-        self._q_prev = np.zeros(self.n)
+        #: the state [v, q_prev] (2, n); ``out``: a caller's (2, n) float64 array to hold it
+        self.state = _storage(out, (2, self.n), 'VelocityFilter out')
+        self.output = self.state[0]
+        self._q_prev = self.state[1]
         self._diff = np.zeros(self.n)
         self._primed = False
 
