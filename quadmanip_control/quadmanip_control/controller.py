@@ -66,6 +66,7 @@ from quadmanip_model.supervision import (STATUS_DAMPED, STATUS_ESTIMATE_STALE, S
                                          STATUS_MEASUREMENT_STALE, STATUS_REFERENCE_STALE)
 
 from . import compiled_dob as _compiled_dob
+from . import compiled_impedance as _compiled_imp
 from .allocation import Allocator
 from .attitude import AttitudePD, ReferenceFilter, SigmaReference
 from .dob import DOb
@@ -248,23 +249,17 @@ class ImpedanceStage:
         self.law = ImpedanceLaw(cfg.S, cfg.D)
         self.t2j = TaskToJoint(kinematics, cfg.jacobian_damping_threshold, cfg.inversion)
         self.smoother = ReferenceFilter(cfg.sigma_bandwidth if cfg.sigma_mode == 'smoothed' else 0.0, cfg.dt, 2)
-        self.q = np.zeros(8)
-        self.q_last = np.zeros(8)
-        self.dq_hat = np.zeros(8)
-        self.q_fb = np.zeros(8)
-        self.dq_fb = np.zeros(8)
-        self.dq_quad = np.zeros(8)
-        self.dq_quad_fb = np.zeros(8)
-        self.ddsigma = np.zeros(2)
-        self.sigma_s = np.zeros(2)
-        self.chi_e = np.zeros(6)
-        self.dchi_e = np.zeros(6)
-        self.ddchi_des = np.zeros(6)
-        self.ddzeta_des = np.zeros(6)
-        from quadmanip_model.kinematics import KinematicState
+        # the per-tick vectors, views of three buffers (rows: compiled_impedance.BUF8_ROWS, BUF6_ROWS;
+        # [sigma_s, ddsigma]) so that the compiled tick takes them as three arguments
+        self.buf8 = np.zeros((len(_compiled_imp.BUF8_ROWS), 8))
+        self.q, self.q_last, self.dq_hat, self.dq_quad, self.q_fb, self.dq_fb, self.dq_quad_fb = self.buf8
+        self.buf6 = np.zeros((len(_compiled_imp.BUF6_ROWS), 6))
+        self.chi_e, self.dchi_e, self.ddchi_des, self.ddzeta_des, self._v6 = self.buf6
+        self.buf2 = np.zeros((2, 2))
+        self.sigma_s, self.ddsigma = self.buf2
+        from quadmanip_model.kinematics import EULER_SINGULAR_COS, KinematicState
         self._ks = KinematicState()      # kinematics of this tick (Kinematics.evaluate)
         self.last_tick: Optional[int] = None   # catch_up_to: the tick of the last computed measurement
-        self._v6 = np.zeros(6)
         self._ref_good = (np.zeros(6), np.zeros(6), np.zeros(6))
         self._F_good = np.zeros(6)
         self._F_zero = np.zeros(6)
@@ -273,6 +268,26 @@ class ImpedanceStage:
         self.last_fault = ''
         self.status = 0
         self._primed = False
+        self._zero2 = np.zeros(2)
+        self._dds_in = np.zeros(2)
+        #: the compiled normal tick (compiled_impedance.tick) over the cores' own arrays; None: the
+        #: Python path only (numba missing, QUADMANIP_COMPILED=0, or a core on its Python path)
+        self._kernel_args: Optional[tuple] = None
+        if compiled.enabled() and self.t2j._compiled and getattr(kinematics, '_compiled', False):
+            t, sm = self.t2j, self.smoother
+            self._kernel_args = (
+                cfg.sigma_mode == 'smoothed', self.vf.state, self.vf.a, self.vf._gain, self.vf_quad.state,
+                self.vf_quad.a, self.vf_quad._gain, self.buf8, self.buf6, sm.buf, sm.coef, float(sm.bandwidth),
+                self.buf2, self._ks.buf, float(kinematics.L0), float(kinematics.L1), float(kinematics.L2),
+                float(EULER_SINGULAR_COS), self.law.S, self.law.D, self.law.buf, t.inversion == 'decoupled',
+                t.epsilon, t.J_used, t._rhs, t._x, t._out)
+            self._warm_kernel()
+
+    def _warm_kernel(self) -> None:
+        """Compile or load compiled_impedance.tick now (never in a tick), on copies of the state."""
+        args = tuple(a.copy() if isinstance(a, np.ndarray) else a for a in self._kernel_args)
+        z6 = np.zeros(6)
+        _compiled_imp.tick(z6, z6, z6, z6, self._zero2, *args)     # numba compiles every branch
 
     @property
     def singular_count(self) -> int:
@@ -343,16 +358,44 @@ class ImpedanceStage:
         status = 0
         if _sanitize_q(q_meas, self.q_last, self.dq_hat, self.dt, self.q, self._primed):
             self._fault('q_meas not finite')
-        self.dq_hat[:] = self.vf.step(self.q)
-        self.dq_quad[:] = self.vf_quad.step(self.q)
-        self.q_last[:] = self.q
-        # reference
+        chi_r, dchi_r, ddchi_r, F_used, status = self._inputs(ref, F_e_hat, estimate_stale, status)
+        if self._kernel_args is not None and self.vf._primed and self.vf_quad._primed:
+            dds = self._dds_in
+            if self.cfg.sigma_mode != 'smoothed':
+                dds = self._measured_ddsigma(ddsigma)
+            code = _compiled_imp.tick(chi_r, dchi_r, ddchi_r, F_used, dds, *self._kernel_args)
+            if code == _compiled_imp.EULER_SINGULAR:
+                self._fault('end-effector Euler angles singular')
+                self.status = status | STATUS_HOLD
+                return self.ddzeta_des
+            t2j = self.t2j                     # TaskToJoint.solve's bookkeeping
+            t2j.singular = t2j._out[0] != 0.0
+            t2j.s_min = float(t2j._out[1])
+            if t2j.singular:
+                t2j.singular_count += 1
+            t2j.ddzeta_des[:] = t2j._x
+            if code == _compiled_imp.NOT_FINITE:
+                self._fault('ddzeta_des not finite')
+        else:
+            if not self._step_python(chi_r, dchi_r, ddchi_r, F_used, ddsigma):
+                self.status = status | STATUS_HOLD
+                return self.ddzeta_des
+        if self.t2j.singular_count != sing0:
+            status |= STATUS_DAMPED
+        if self.faults != faults0:
+            status |= STATUS_HOLD
+        self.status = status
+        return self.ddzeta_des
+
+    def _inputs(self, ref, F_e_hat, estimate_stale: bool, status: int) -> tuple:
+        """(chi_r, dchi_r, ddchi_r, F_used, status) of this tick by the stage's NaN and staleness
+        policy: float64 C-contiguous (6,) arrays."""
         if ref is None:                         # stale: hold the last good pose, at rest
             status |= STATUS_REFERENCE_STALE
             chi_r, dchi_r, ddchi_r = self._ref_good[0], self._zero6, self._zero6
         else:
             try:
-                chi_r, dchi_r, ddchi_r = (np.asarray(r, dtype=float) for r in ref)
+                chi_r, dchi_r, ddchi_r = (np.ascontiguousarray(r, dtype=float) for r in ref)
                 ok = (chi_r.shape == (6,) and dchi_r.shape == (6,) and ddchi_r.shape == (6,)
                       and all_finite(chi_r) and all_finite(dchi_r) and all_finite(ddchi_r))
             except (TypeError, ValueError):
@@ -373,6 +416,24 @@ class ImpedanceStage:
                 self._F_good[:] = F
             else:
                 self._fault('F_e_hat not finite')
+        return chi_r, dchi_r, ddchi_r, F_used, status
+
+    def _measured_ddsigma(self, ddsigma) -> np.ndarray:
+        """sigma_mode "measured": the previous tick's ddsigma_des (None or not finite: 0)."""
+        if ddsigma is None:
+            return self._zero2
+        dd = np.asarray(ddsigma, dtype=float)
+        if dd.shape == (2,) and all_finite(dd):
+            self._dds_in[:] = dd
+            return self._dds_in
+        return self._zero2
+
+    def _step_python(self, chi_r, dchi_r, ddchi_r, F_used, ddsigma) -> bool:
+        """The tick after the input selection, in Python (compiled_impedance.tick's reference).
+        False when the end-effector Euler angles are singular (nothing after the kinematics done)."""
+        self.dq_hat[:] = self.vf.step(self.q)
+        self.dq_quad[:] = self.vf_quad.step(self.q)
+        self.q_last[:] = self.q
         # sigma in the task-space feedback (eq:xedot, eq:qdd_des)
         self.q_fb[:] = self.q
         self.dq_fb[:] = self.dq_hat
@@ -389,11 +450,7 @@ class ImpedanceStage:
             self.ddsigma[:] = [ww * (a - b) - w2 * c for a, b, c in zip(sig, self.sigma_s.tolist(), s.dout.tolist())]
         else:
             self.sigma_s[:] = self.q[SIGMA_IDX]
-            if ddsigma is None:
-                self.ddsigma[:] = 0.0
-            else:
-                dd = np.asarray(ddsigma, dtype=float)
-                self.ddsigma[:] = dd if (dd.shape == (2,) and all_finite(dd)) else 0.0
+            self.ddsigma[:] = self._measured_ddsigma(ddsigma)
         # one kinematics pass at (q_fb, dq_quad_fb): chi_e (eq:pe, eq:Re_cpct), J_v (eq:vediv, q order),
         # Q_e, Q_e^-1 (eq:xedot), dJ_v and dQ_e along the quadratic-term rate
         ks = self._ks
@@ -402,8 +459,7 @@ class ImpedanceStage:
         except ValueError:                                           # theta_e = +-90 deg (ZYX singular)
             self.chi_e[:] = ks.chi_e
             self._fault('end-effector Euler angles singular')
-            self.status = status | STATUS_HOLD
-            return self.ddzeta_des
+            return False
         self.chi_e[:] = ks.chi_e
         np.dot(ks.Q_e_inv, np.dot(ks.J_v, self.dq_fb, out=self._v6), out=self.dchi_e)
         self.law.step(chi_r, dchi_r, ddchi_r, self.chi_e, self.dchi_e, F_used)         # eq:xe_des
@@ -414,12 +470,7 @@ class ImpedanceStage:
             self.ddzeta_des[:] = out
         else:
             self._fault('ddzeta_des not finite')
-        if self.t2j.singular_count != sing0:
-            status |= STATUS_DAMPED
-        if self.faults != faults0:
-            status |= STATUS_HOLD
-        self.status = status
-        return self.ddzeta_des
+        return True
 
     # state vector: [q_last, dq_hat (vf), dq_quad (vf_quad), smoother y, dy]
     def state_vector(self) -> np.ndarray:

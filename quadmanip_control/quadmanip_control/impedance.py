@@ -50,9 +50,11 @@ class ImpedanceLaw:
             raise ValueError(f'ImpedanceLaw: stiffness and damping must have 6 values, got {self.S.shape}, {self.D.shape}')
         if not (np.all(np.isfinite(self.S)) and np.all(np.isfinite(self.D))):
             raise ValueError('ImpedanceLaw: stiffness and damping must be finite')
-        self.ddchi_des = np.zeros(6)
-        self.error = np.zeros(6)     # e_e = chi_r - chi (angles wrapped)
-        self.derror = np.zeros(6)    # de_e
+        #: [error, derror, ddchi_des] (3, 6), one array (the compiled impedance stage takes it whole)
+        self.buf = np.zeros((3, 6))
+        self.error = self.buf[0]       # e_e = chi_r - chi (angles wrapped)
+        self.derror = self.buf[1]      # de_e
+        self.ddchi_des = self.buf[2]
 
     def step(self, chi_r: np.ndarray, dchi_r: np.ndarray, ddchi_r: np.ndarray, chi_e: np.ndarray,
              dchi_e: np.ndarray, F_e_hat: np.ndarray) -> np.ndarray:

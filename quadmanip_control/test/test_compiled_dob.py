@@ -89,9 +89,10 @@ def test_compiled_singular_allocation_holds_the_safe_command(monkeypatch) -> Non
 
 
 def test_compiled_closed_loop_stays_with_python_loop(monkeypatch) -> None:
-    """2 s of the whole controller in closed loop on its own nominal model (rigid-body integration
-    of M ddq = B u - C dq - G by the Dynamics object, a reference step), each path on its own state:
-    the round-off differences do not grow past 1e-9."""
+    """2 s of the whole controller (both stages compiled against both on their Python paths) in
+    closed loop on its own nominal model (rigid-body integration of M ddq = B u - C dq - G by the
+    Dynamics object, a reference step), each path on its own state: the round-off differences do
+    not grow past 1e-9."""
     py, cc = _pair(monkeypatch)
     ref = (py.kin.end_effector(Q0) + np.array([0.1, -0.1, 0.05, 0.0, 0.0, 0.1]), np.zeros(6), np.zeros(6))
     dyn = py.dynamics
