@@ -109,3 +109,18 @@ def test_compiled_closed_loop_stays_with_python_loop(monkeypatch) -> None:
         worst = max(worst, float(np.max(np.abs(states[0][0] - states[1][0]))))
     assert worst < 1e-9
     assert np.linalg.norm(states[0][1]) < 10.0          # it flew (no divergence hidden by both paths)
+
+
+def test_compiled_stages_compile_nothing_in_their_ticks(monkeypatch) -> None:
+    """Both stage kernels are compiled (or loaded) once at construction for the argument types of
+    the ticks: no second signature appears when the controller runs."""
+    from quadmanip_control import compiled_dob, compiled_impedance
+    monkeypatch.setenv('QUADMANIP_COMPILED', '1')
+    c = Controller(Params.load())
+    c.reset(Q0)
+    n = (len(compiled_dob.tick.signatures), len(compiled_impedance.tick.signatures))
+    assert min(n) >= 1
+    ref = (list(c.kin.end_effector(Q0)), [0.0] * 6, [0.0] * 6)        # lists, as a caller may pass them
+    for k in range(20):
+        c.step(Q0 + 1e-4 * k, ref, [0.1] * 6)
+    assert (len(compiled_dob.tick.signatures), len(compiled_impedance.tick.signatures)) == n

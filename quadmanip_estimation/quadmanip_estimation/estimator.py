@@ -53,11 +53,13 @@ from typing import Any, Optional
 
 import numpy as np
 
+from quadmanip_model import compiled
 from quadmanip_model.compiled import all_finite
 from quadmanip_model.kinematics import Kinematics
 from quadmanip_model.regressor import Regressor
 
-from .ftrls import FTRLS
+from . import compiled_estimator as _compiled_est
+from .ftrls import _NO_RATE_SCALE, FTRLS
 from .state_filter import FirstOrderChain, StateVariableFilter
 
 try:
@@ -243,6 +245,51 @@ class ContactEstimator:
         self.wind = self.ftrls.h[self.sl_w]
         self.accepted = False
         self.ticks = 0
+        #: the compiled normal tick (compiled_estimator.tick); None: the Python path only (numba
+        #: missing, QUADMANIP_COMPILED=0, the naive filter, or a core on its Python path)
+        self._kernel_static: Optional[tuple] = None
+        ft = self.ftrls
+        if (compiled.enabled() and self._naive is None and reg._kernel is not None
+                and getattr(self.kinematics, '_compiled', False) and ft._compiled):
+            from quadmanip_model.kinematics import EULER_SINGULAR_COS, KinematicState
+            rk = reg._kernel
+            kin = self.kinematics
+            svf = self._svf
+            self._ks = KinematicState()
+            self._kernel_static = (
+                cfg.target == 'dob', self._Mn, self._ks.buf, float(kin.L0), float(kin.L1), float(kin.L2),
+                float(EULER_SINGULAR_COS), self._chi_m, self._u, svf._Phi, svf._Gam, svf._wq, svf._wv,
+                rk[0], rk[1], rk[2], self._Y, self._Y[:, :self._n_reg], rk[3], rk[4], rk[5], rk[6], rk[7], rk[8],
+                self._n_reg, self.n_h > self._n_reg, self._tau_f, self.chi_hat, self.dchi_hat, self.stiffness,
+                self.damping, self.F_e_hat, self.dt)
+            self._kernel_ftrls = (
+                ft._Ye, ft._r, ft._g, ft._x, ft.estimated, ft._all,
+                math.nan if ft.fixed_eta is None else ft.fixed_eta, ft.eta_min, ft.gamma_g, ft.mode == 'rate',
+                ft.forgetting_period, ft.floor, _NO_RATE_SCALE if ft.rate_scale is None else ft.rate_scale,
+                ft.max_condition, ft._out)
+            self._warm_kernel()
+
+    def _kernel_args(self, q: np.ndarray, tgt: np.ndarray, do_update: bool, x: np.ndarray, xn: np.ndarray,
+                     h: np.ndarray, R_inv: np.ndarray, Pn: np.ndarray, chol: np.ndarray) -> tuple:
+        return (q, tgt, do_update, x, xn, *self._kernel_static, h, R_inv, Pn, chol, *self._kernel_ftrls)
+
+    def _warm_kernel(self) -> None:
+        """Compile or load compiled_estimator.tick now (never in a tick), on copies of the state."""
+        args = self._kernel_args(np.zeros(NQ), np.zeros(NQ), True, self._svf.x, self._svf._xn, self.ftrls.h,
+                                 self.ftrls.R_inv, self.ftrls._Pn, self.ftrls._chol_n)
+        copied = []
+        for a in args:
+            if isinstance(a, np.ndarray) and a.base is not None and a.base is self._Y:
+                copied.append(None)                     # the view of Y: rebuilt on the copy below
+            elif isinstance(a, np.ndarray):
+                copied.append(a.copy())
+            elif isinstance(a, tuple):
+                copied.append(tuple(b.copy() if isinstance(b, np.ndarray) else b for b in a))
+            else:
+                copied.append(a)
+        iY = next(i for i, a in enumerate(args) if a is self._Y)
+        copied[iY + 1] = copied[iY][:, :self._n_reg]
+        _compiled_est.tick(*copied)
 
     # ---------------------------------------------------------------- read-only views
     @property
@@ -320,6 +367,18 @@ class ContactEstimator:
                 self.accepted = False
                 return self.F_e_hat
             tgt = tau_dis_hat
+        if self._kernel_static is not None and self._chi_init and self._svf.initialised:
+            # the normal tick in one compiled call (compiled_estimator.tick)
+            q = np.ascontiguousarray(q_meas, dtype=np.float64)
+            tg = np.ascontiguousarray(tgt, dtype=np.float64)
+            if q.shape == (NQ,) and tg.shape == (NQ,):
+                ft, svf = self.ftrls, self._svf
+                do_update = self.ticks * self.dt >= cfg.warmup_time
+                code = _compiled_est.tick(*self._kernel_args(q, tg, do_update, svf.x, svf._xn, ft.h, ft.R_inv,
+                                                             ft._Pn, ft._chol_n))
+                self.accepted = ft._finish_compiled(code) if do_update else False
+                self.ticks += 1
+                return self.F_e_hat
 
         # --- measured task-space pose, Euler angles unwrapped so the filters see no 2 pi jumps
         chi_w = kin.end_effector(q_meas)

@@ -338,6 +338,11 @@ class FTRLS:
             self.estimated, self._all, math.nan if self.fixed_eta is None else self.fixed_eta,
             self.eta_min, self.gamma_g, self.mode == 'rate', self.forgetting_period, self.dt, self.floor,
             _NO_RATE_SCALE if self.rate_scale is None else self.rate_scale, self.max_condition, self._out)
+        return self._finish_compiled(code)
+
+    def _finish_compiled(self, code: int) -> bool:
+        """The bookkeeping of a compiled update that returned ``code`` (also called by the compiled
+        estimator tick, which runs compiled_ftrls.update itself)."""
         if code != compiled_ftrls.ACCEPTED:
             return self._skip(compiled_ftrls.SKIP_REASONS[code])
         self.R_inv, self._Pn = self._Pn, self.R_inv
