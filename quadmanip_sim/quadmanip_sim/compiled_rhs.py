@@ -74,9 +74,37 @@ def pack(forces, P: np.ndarray) -> np.ndarray:
     return P
 
 
+#: layout of the ground-truth record of ``truth_terms`` (the buffers of ``Plant.truth``): name, size
+TRUTH_LAYOUT = (('ddq', 8), ('chi_e', 6), ('dchi_e', 6), ('F_e', 6), ('tau_l', 8), ('F_w', 3), ('tau_w', 8),
+                ('tau_gyro', 8))
+TRUTH_SIZE = sum(n for _, n in TRUTH_LAYOUT)
+_T_DDQ, _T_CHI, _T_DCHI, _T_FE, _T_TAUL, _T_FW, _T_TAUW, _T_GYRO = 0, 8, 14, 20, 26, 34, 37, 45
+
+
 @njit(cache=True)
 def _rhs(ch, ws, P, x, out, counts, tau, ddq, p_e, R_e, Jv, Jc, chi, dchi, F):
     """out = dx/dt for x = [q; dq] (the sums of ``plant._Forces.external`` and ``accel``)."""
+    _accel(ch, ws, P, x, counts, tau, ddq, p_e, R_e, Jv, Jc, chi, dchi, F, False, out)
+    n = 8
+    for j in range(n):
+        out[j] = x[n + j]
+        out[n + j] = ddq[j]
+
+
+@njit(cache=True)
+def truth_terms(ch, ws, P, x, rec):
+    """The ground truth of ``Plant.truth`` at x = [q; dq] under the held inputs P, into rec
+    (TRUTH_LAYOUT): ddq and the terms ``plant._Forces.external`` records (chi_e, dchi_e and, with a
+    contact, F_e and tau_l; F_w, tau_w, tau_gyro)."""
+    counts = np.zeros(2, dtype=np.int64)
+    _accel(ch, ws, P, x, counts, np.empty(8), np.empty(8), np.empty(3), np.empty((3, 3)), np.empty((6, 8)),
+           np.empty((6, 8)), np.empty(6), np.empty(6), np.empty(6), True, rec)
+
+
+@njit(cache=True)
+def _accel(ch, ws, P, x, counts, tau, ddq, p_e, R_e, Jv, Jc, chi, dchi, F, record, rec):
+    """ddq of eq:dyn_gen at x = [q; dq] into ddq (tau: the generalized force on the right); with
+    ``record`` also ddq and the individual terms into rec (TRUTH_LAYOUT)."""
     n = 8
     q = x[:n]
     dq = x[n:]
@@ -96,19 +124,26 @@ def _rhs(ch, ws, P, x, out, counts, tau, ddq, p_e, R_e, Jv, Jc, chi, dchi, F):
     My = r10 * mx + r11 * my + r12 * mz
     Mz = r20 * mx + r21 * my + r22 * mz
     h = P[P_H]
+    gx = gy = gz = 0.0
     if h != 0.0:
         dpsi, dth, dph = dq[3], dq[4], dq[5]
         wx = -sps * dth + cps * cth * dph
         wy = cps * dth + sps * cth * dph
         wz = dpsi - sth * dph
         zx, zy, zz = h * r02, h * r12, h * r22
-        Mx += -(wy * zz - wz * zy)
-        My += -(wz * zx - wx * zz)
-        Mz += -(wx * zy - wy * zx)
+        gx = -(wy * zz - wz * zy)
+        gy = -(wz * zx - wx * zz)
+        gz = -(wx * zy - wy * zx)
+        Mx += gx
+        My += gy
+        Mz += gz
+    Fwx = Fwy = 0.0
     if P[P_WIND] != 0.0:
         z2 = z * z
-        Fx += z2 * (P[P_WIND_C] * sth + P[P_WIND_C + 1] * cth)
-        Fy += z2 * (P[P_WIND_C + 2] * sph + P[P_WIND_C + 3] * cph)
+        Fwx = z2 * (P[P_WIND_C] * sth + P[P_WIND_C + 1] * cth)
+        Fwy = z2 * (P[P_WIND_C + 2] * sph + P[P_WIND_C + 3] * cph)
+        Fx += Fwx
+        Fy += Fwy
     tau[0] = Fx
     tau[1] = Fy
     tau[2] = Fz
@@ -117,8 +152,23 @@ def _rhs(ch, ws, P, x, out, counts, tau, ddq, p_e, R_e, Jv, Jc, chi, dchi, F):
     tau[5] = cps * cth * Mx + sps * cth * My - sth * Mz
     tau[6] = P[6]
     tau[7] = P[7]
+    if record:
+        for j in range(n):
+            rec[_T_GYRO + j] = 0.0
+            rec[_T_TAUW + j] = 0.0
+            rec[_T_TAUL + j] = 0.0
+        rec[_T_GYRO + 3] = gz
+        rec[_T_GYRO + 4] = -sps * gx + cps * gy
+        rec[_T_GYRO + 5] = cps * cth * gx + sps * cth * gy - sth * gz
+        rec[_T_FW] = Fwx
+        rec[_T_FW + 1] = Fwy
+        rec[_T_FW + 2] = 0.0
+        rec[_T_TAUW] = -Fwx
+        rec[_T_TAUW + 1] = -Fwy
+        for r in range(6):
+            rec[_T_FE + r] = 0.0
     kind = int(P[P_CONTACT])
-    if kind != CONTACT_NONE:
+    if kind != CONTACT_NONE or record:
         frame_jacobian(ch, q, p_e, R_e, Jv, ws)
         # chi_e = [p_e, ZYX(R_e)] (eq:pe, eq:Re_cpct); zyx_from_rot
         hyp = math.hypot(R_e[0, 0], R_e[1, 0])
@@ -149,6 +199,11 @@ def _rhs(ch, ws, P, x, out, counts, tau, ddq, p_e, R_e, Jv, Jc, chi, dchi, F):
             for j in range(n):
                 acc += Jc[r, j] * dq[j]
             dchi[r] = acc
+        if record:
+            for r in range(6):
+                rec[_T_CHI + r] = chi[r]
+                rec[_T_DCHI + r] = dchi[r]
+    if kind != CONTACT_NONE:
         if kind == CONTACT_LINEAR:
             for r in range(6):
                 F[r] = P[P_STIFF + r] * chi[r] + P[P_DAMP + r] * dchi[r]
@@ -170,6 +225,11 @@ def _rhs(ch, ws, P, x, out, counts, tau, ddq, p_e, R_e, Jv, Jc, chi, dchi, F):
             for r in range(6):
                 acc += Jc[r, j] * F[r]
             tau[j] -= acc
+            if record:
+                rec[_T_TAUL + j] = acc
+        if record:
+            for r in range(6):
+                rec[_T_FE + r] = F[r]
     s = P[P_SCALE]
     if s == 1.0:
         aba(ch, q, dq, tau, ddq, ws)
@@ -181,9 +241,9 @@ def _rhs(ch, ws, P, x, out, counts, tau, ddq, p_e, R_e, Jv, Jc, chi, dchi, F):
         aba(ch, q, dq, tau, ddq, ws)
         for j in range(n):
             ddq[j] /= s
-    for j in range(n):
-        out[j] = dq[j]
-        out[n + j] = ddq[j]
+    if record:
+        for j in range(n):
+            rec[_T_DDQ + j] = ddq[j]
 
 
 @njit(cache=True)

@@ -399,6 +399,9 @@ class Plant:
             # compile (first use on a machine, ~5 s) or load from numba's cache (~0.2 s) now, not
             # at the first tick of a realtime flight: zero substeps integrate nothing
             compiled_rhs.rk4_tick(ch, ws, P, np.zeros(NX), self.dt, 0, counts)
+            P_warm = np.zeros(compiled_rhs.P_SIZE)
+            P_warm[compiled_rhs.P_SCALE] = 1.0      # a valid input (s_M = 1): the whole kernel compiles
+            compiled_rhs.truth_terms(ch, ws, P_warm, np.zeros(NX), np.zeros(compiled_rhs.TRUTH_SIZE))
 
         # --- state and truth buffers ---
         self._x = np.zeros(NX)
@@ -408,9 +411,14 @@ class Plant:
         self._q = self._x[:NQ]
         self._dq = self._x[NQ:]
         self._tick: int = 0
-        self._truth_buf: dict[str, np.ndarray] = {
-            'ddq': np.zeros(NQ), 'chi_e': np.zeros(6), 'dchi_e': np.zeros(6), 'F_e': np.zeros(6),
-            'tau_l': np.zeros(NQ), 'F_w': np.zeros(3), 'tau_w': np.zeros(NQ), 'tau_gyro': np.zeros(NQ)}
+        # the truth of the current tick: views of one flat buffer (compiled_rhs.TRUTH_LAYOUT), which
+        # the compiled truth_terms fills in one call
+        self._truth_flat = np.zeros(compiled_rhs.TRUTH_SIZE)
+        self._truth_buf: dict[str, np.ndarray] = {}
+        o = 0
+        for name, n in compiled_rhs.TRUTH_LAYOUT:
+            self._truth_buf[name] = self._truth_flat[o:o + n]
+            o += n
         self._truth_tick: int = -1
         self._check_schedule()
         self.reset()
@@ -531,7 +539,12 @@ class Plant:
         """Ground truth at the current tick (see :class:`Truth`)."""
         b = self._truth_buf
         if self._truth_tick != self._tick:
-            b['ddq'][:] = self._forces.accel(self._q, self._dq, b)
+            if self._tick_kernel is None:
+                b['ddq'][:] = self._forces.accel(self._q, self._dq, b)
+            else:                         # one compiled call, the same sums (compiled_rhs.truth_terms)
+                ch, ws, P, _ = self._tick_kernel
+                compiled_rhs.pack(self._forces, P)
+                compiled_rhs.truth_terms(ch, ws, P, self._x, self._truth_flat)
             self._truth_tick = self._tick
         a = self.actuators
         return Truth(

@@ -64,3 +64,39 @@ def test_compiled_flight_stays_with_python_flight(monkeypatch, params) -> None:
         cc.step(u)
     np.testing.assert_allclose(cc._x, py._x, rtol=0, atol=1e-9)
     assert cc._rk4.evaluations == py._rk4.evaluations
+
+
+@pytest.mark.parametrize('kind', ['linear', 'surface', 'none'])
+def test_compiled_truth_equals_python_truth(monkeypatch, params, kind) -> None:
+    """Plant.truth from the compiled truth_terms equals the Python path's (ddq and every recorded
+    term, to round-off) at random states and commands, with wind, gyroscopics, each contact model
+    (the surface both touching and not) and the uncertainty step; and it satisfies eq:dyn_gen:
+    s_M (M ddq + C dq + G) = B u_applied + tau_gyro - tau_w - tau_l."""
+    p = params.with_overrides({'environment.kind': kind, 'wind.enabled': True, **CONTACTS})
+    events = [{'time': 0.05, 'kind': 'uncertainty', 'inertia_scale': 1.1, 'actuator_scale': 0.9}]
+    py, cc = _pair(monkeypatch, p, {'noise': False, 'events': events})
+    rng = np.random.default_rng(4)
+    hover = py.hover_input()
+    keys = ('ddq', 'chi_e', 'dchi_e', 'F_e', 'tau_l', 'F_w', 'tau_w', 'tau_gyro')
+    touched = 0
+    for k in range(100):
+        u = hover * rng.uniform(0.8, 1.2, 6)
+        py.step(u)
+        cc.step(u)
+        x = py._x.copy()
+        x[:8] += rng.normal(0, 0.05, 8)
+        x[8:] += rng.normal(0, 0.5, 8)
+        cc._x[:] = x
+        py._x[:] = x
+        py._truth_tick = cc._truth_tick = -1
+        a, b = py.truth(), cc.truth()
+        for key in keys:
+            va, vb = np.asarray(getattr(a, key if key != 'F_e' else 'F_e')), np.asarray(getattr(b, key))
+            np.testing.assert_allclose(vb, va, rtol=1e-11, atol=1e-11, err_msg=f'{key} at {k}')
+        touched += bool(np.any(a.F_e != 0.0))
+        s = cc._forces.inertia_scale
+        lhs = s * (cc.dynamics.mass_matrix(b.q) @ b.ddq + cc.dynamics.bias(b.q, b.dq))
+        rhs = cc.input_map.B(b.q) @ b.u_applied + b.tau_gyro - b.tau_w - b.tau_l
+        np.testing.assert_allclose(lhs, rhs, rtol=1e-9, atol=1e-9)
+    if kind != 'none':
+        assert touched > 0
