@@ -75,11 +75,7 @@ class Actuators:
         Raises ValueError on a wrong shape or a non-finite entry (a NaN command is a bug upstream,
         never silently replaced).
         """
-        u = np.asarray(u, dtype=float)
-        if u.shape != (NU,):
-            raise ValueError(f'actuator command must have shape ({NU},), got {u.shape}')
-        if not all_finite(u):
-            raise ValueError(f'actuator command is not finite: {u}')
+        u = self.checked(u)
         self.u_command[:] = u
         np.less(u, self.lower, out=self._mask)
         self.clip_low += self._mask
@@ -88,6 +84,16 @@ class Actuators:
         np.clip(u, self.lower, self.upper, out=self.u_clipped)
         np.multiply(self.u_clipped, self.scale, out=self.u_applied)
         return self.u_applied
+
+    @staticmethod
+    def checked(u: np.ndarray) -> np.ndarray:
+        """u as a float64 (6,) array; ValueError on a wrong shape or a non-finite entry."""
+        u = np.asarray(u, dtype=float)
+        if u.shape != (NU,):
+            raise ValueError(f'actuator command must have shape ({NU},), got {u.shape}')
+        if not all_finite(u):
+            raise ValueError(f'actuator command is not finite: {u}')
+        return u
 
     def reapply_scale(self) -> None:
         """Recompute ``u_applied`` from the held (clipped) command after a change of ``scale``."""

@@ -247,6 +247,39 @@ def _accel(ch, ws, P, x, counts, tau, ddq, p_e, R_e, Jv, Jc, chi, dchi, F, recor
 
 
 @njit(cache=True)
+def latch_input(u, gyro, lower, upper, scale, clip_low, clip_high, u_command, u_clipped, u_applied, PN,
+                act_scale, kf, spin, Ir, wB, P):
+    """``Actuators.apply`` then ``_Forces.set_input`` for a finite command u (6,): the clip counts,
+    u_command, u_clipped = clip(u), u_applied = scale u_clipped; the body wrench wB = PN u_applied
+    (also into P) and, with ``gyro``, the rotor momentum h = Ir sum_j spin_j Omega_j (eq:thrust:
+    Omega_j = sqrt(max(F_j act_scale_j, 0) / KF_j); into P). Returns h."""
+    for i in range(6):
+        v = u[i]
+        u_command[i] = v
+        if v < lower[i]:
+            clip_low[i] += 1
+        if v > upper[i]:
+            clip_high[i] += 1
+        c = min(max(v, lower[i]), upper[i])
+        u_clipped[i] = c
+        u_applied[i] = c * scale[i]
+    for r in range(8):
+        acc = 0.0
+        for c in range(6):
+            acc += PN[r, c] * u_applied[c]
+        wB[r] = acc
+        P[P_WRENCH + r] = acc
+    h = 0.0
+    if gyro:
+        acc = 0.0
+        for j in range(4):
+            acc += spin[j] * math.sqrt(max(u_applied[j] * act_scale[j], 0.0) / kf[j])
+        h = Ir * acc
+    P[P_H] = h
+    return h
+
+
+@njit(cache=True)
 def rk4_tick(ch, ws, P, x, h, substeps, counts):
     """Advance x = [q; dq] (16,) in place by h [s] in ``substeps`` classic RK4 steps (the arithmetic
     of ``integrator.RK4.step``); ``counts`` [evaluations, evaluations in contact] of a surface contact

@@ -391,6 +391,7 @@ class Plant:
         self._rk4 = RK4(NX)
         # the compiled tick (compiled_rhs): same sums, one call; None = the Python path
         self._tick_kernel: tuple | None = None
+        self._latch_args: tuple | None = None   # compiled_rhs.latch_input's arguments after u
         if compiled.enabled():
             chain = compiled.ChainArrays.from_model(self.dynamics.model, self.dynamics.ee_frame_id)
             self._tick_kernel = (chain.as_tuple(), compiled.workspace(NQ), np.zeros(compiled_rhs.P_SIZE),
@@ -399,6 +400,11 @@ class Plant:
             # compile (first use on a machine, ~5 s) or load from numba's cache (~0.2 s) now, not
             # at the first tick of a realtime flight: zero substeps integrate nothing
             compiled_rhs.rk4_tick(ch, ws, P, np.zeros(NX), self.dt, 0, counts)
+            a, im, fo = self.actuators, self.input_map, self._forces
+            self._latch_args = (a.lower, a.upper, a.scale, a.clip_low, a.clip_high, a.u_command, a.u_clipped,
+                                a.u_applied, im._PN, im.actuator_scale, im._kf, fo._spin, fo._Ir, fo._wB, P)
+            compiled_rhs.latch_input(np.zeros(6), True, *(b.copy() if isinstance(b, np.ndarray) else b
+                                                          for b in self._latch_args))
             P_warm = np.zeros(compiled_rhs.P_SIZE)
             P_warm[compiled_rhs.P_SCALE] = 1.0      # a valid input (s_M = 1): the whole kernel compiles
             compiled_rhs.truth_terms(ch, ws, P_warm, np.zeros(NX), np.zeros(compiled_rhs.TRUTH_SIZE))
@@ -489,9 +495,13 @@ class Plant:
     def step(self, u: np.ndarray) -> None:
         """Apply command ``u`` (6,) [N x4, N m x2] over [t_k, t_k + dt) (zero-order hold) and advance
         to tick k + 1. Raises ValueError for a bad command, FloatingPointError if the state diverges."""
-        self.actuators.apply(u)
         f = self._forces
-        f.set_input()
+        if self._latch_args is None:
+            self.actuators.apply(u)
+            f.set_input()
+        else:                                   # the same in one compiled call
+            f._h = compiled_rhs.latch_input(np.ascontiguousarray(Actuators.checked(u)), f.gyro, *self._latch_args)
+            f._wBl = f._wB.tolist()
         if f.switching:
             self._x_start[:] = self._x
             f.n_evals = f.n_active = 0

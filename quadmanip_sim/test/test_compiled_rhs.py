@@ -100,3 +100,34 @@ def test_compiled_truth_equals_python_truth(monkeypatch, params, kind) -> None:
         np.testing.assert_allclose(lhs, rhs, rtol=1e-9, atol=1e-9)
     if kind != 'none':
         assert touched > 0
+
+
+@pytest.mark.parametrize('gyro', [True, False])
+def test_compiled_input_latch_equals_actuators_and_set_input(monkeypatch, params, gyro) -> None:
+    """The compiled latch (compiled_rhs.latch_input) leaves the actuators and the held inputs as
+    Actuators.apply + _Forces.set_input do: clip counts, u_command / u_clipped / u_applied, body
+    wrench, rotor momentum; after the actuator-loss event too. A bad command raises the same error."""
+    events = [{'time': 0.02, 'kind': 'uncertainty', 'actuator_scale': [0.9, 1.0, 0.8, 1.0, 0.7, 1.0]}]
+    py, cc = _pair(monkeypatch, params, {'noise': False, 'events': events})
+    py._forces.gyro = cc._forces.gyro = gyro
+    rng = np.random.default_rng(9)
+    hover = py.hover_input()
+    for k in range(60):
+        u = hover * rng.uniform(0.5, 1.5, 6)
+        u[rng.integers(0, 6)] = 1e3 * (1 if k % 2 else -1)        # one actuator clipped each tick
+        cc._x[:] = py._x
+        py.step(u)
+        cc.step(u)
+        a, b = py.actuators, cc.actuators
+        for name in ('clip_low', 'clip_high', 'u_command', 'u_clipped', 'u_applied'):
+            np.testing.assert_array_equal(getattr(b, name), getattr(a, name), err_msg=name)
+        np.testing.assert_allclose(cc._forces._wB, py._forces._wB, rtol=1e-14, atol=1e-12)
+        assert cc._forces._wBl == pytest.approx(py._forces._wBl, rel=1e-14, abs=1e-12)
+        assert cc._forces._h == pytest.approx(py._forces._h, rel=1e-13, abs=1e-15)
+    assert py.actuators.clip_low.sum() > 0 and py.actuators.clip_high.sum() > 0
+    assert (py._forces._h != 0.0) == gyro
+    for plant in (py, cc):
+        with pytest.raises(ValueError, match='not finite'):
+            plant.step(np.full(6, np.nan))
+        with pytest.raises(ValueError, match='shape'):
+            plant.step(np.zeros(5))
