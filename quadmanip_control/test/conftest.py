@@ -35,3 +35,22 @@ def hover_q() -> np.ndarray:
     q = np.zeros(8)
     q[2] = 1.0
     return q
+
+
+@pytest.fixture
+def controller_pair(monkeypatch):
+    """``make(q0, stage, **overrides)`` -> (Controller on its Python paths, Controller on the
+    compiled kernels), the same overrides, both reset at q0; ``stage`` ('dob' or 'impedance') is
+    checked to be on the path each should be (the compiled-stage tests)."""
+    def make(q0: np.ndarray, stage: str, **overrides):
+        from quadmanip_control.controller import Controller
+        out = []
+        for flag in ('0', '1'):
+            monkeypatch.setenv('QUADMANIP_COMPILED', flag)
+            c = Controller(Params.load(), **overrides)
+            c.reset(q0)
+            out.append(c)
+        py, cc = out
+        assert getattr(py, stage)._kernel_args is None and getattr(cc, stage)._kernel_args is not None
+        return py, cc
+    return make

@@ -15,18 +15,6 @@ pytestmark = pytest.mark.skipif(not compiled.AVAILABLE, reason='numba not import
 Q0 = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, -1.2, 0.3])
 
 
-def _pair(monkeypatch, **overrides):
-    """The same controller twice: Python DOb stage, compiled DOb stage; both reset at Q0 (hover)."""
-    out = []
-    for flag in ('0', '1'):
-        monkeypatch.setenv('QUADMANIP_COMPILED', flag)
-        c = Controller(Params.load(), **overrides)
-        c.reset(Q0)
-        out.append(c)
-    assert out[0].dob._kernel_args is None and out[1].dob._kernel_args is not None
-    return out
-
-
 def _observable(stage):
     """Everything a DObStage tick writes that anything reads, as one vector, and its counters."""
     vec = np.concatenate([stage.u, stage.u_safe, stage.tau, stage.tau_cmd, stage.tau_dis_hat, stage.dq_hat,
@@ -39,12 +27,12 @@ def _observable(stage):
 
 
 @pytest.mark.parametrize('reference_bandwidth', [40.0, 0.0])
-def test_compiled_tick_equals_python_tick(monkeypatch, reference_bandwidth) -> None:
+def test_compiled_tick_equals_python_tick(controller_pair, reference_bandwidth) -> None:
     """From the same state, each tick gives the same outputs, state and counters (to round-off), over
     random measurements and ddzeta_des that drive the thrust floor, the tilt limit and the would-clip
     counts; the failsafe ticks in between (position hold, stale measurement, non-finite inputs) take
     the Python path in both and must continue from the compiled state."""
-    py, cc = _pair(monkeypatch, reference_bandwidth=reference_bandwidth)
+    py, cc = controller_pair(Q0, 'dob', reference_bandwidth=reference_bandwidth)
     rng = np.random.default_rng(5)
     worst = 0.0
     for k in range(600):
@@ -72,10 +60,10 @@ def test_compiled_tick_equals_python_tick(monkeypatch, reference_bandwidth) -> N
     assert s.hold_ticks > 0 and s.faults > 0
 
 
-def test_compiled_singular_allocation_holds_the_safe_command(monkeypatch) -> None:
+def test_compiled_singular_allocation_holds_the_safe_command(controller_pair) -> None:
     """An exactly singular B_6 (a zero column of the rotor mixing) gives what the Python path gives:
     u = u_safe, the fault counted, the allocator's singular count, u never NaN."""
-    py, cc = _pair(monkeypatch)
+    py, cc = controller_pair(Q0, 'dob')
     for c in (py, cc):
         c.dob.step(Q0, np.zeros(6))
         c.input_map._PN[:, 0] = 0.0        # no rotor 1: B_6 loses rank exactly
@@ -88,12 +76,12 @@ def test_compiled_singular_allocation_holds_the_safe_command(monkeypatch) -> Non
     assert np.all(np.isfinite(cc.dob.u)) and np.array_equal(cc.dob.u, cc.dob.u_safe)
 
 
-def test_compiled_closed_loop_stays_with_python_loop(monkeypatch) -> None:
+def test_compiled_closed_loop_stays_with_python_loop(controller_pair) -> None:
     """2 s of the whole controller (both stages compiled against both on their Python paths) in
     closed loop on its own nominal model (rigid-body integration of M ddq = B u - C dq - G by the
     Dynamics object, a reference step), each path on its own state: the round-off differences do
     not grow past 1e-9."""
-    py, cc = _pair(monkeypatch)
+    py, cc = controller_pair(Q0, 'dob')
     ref = (py.kin.end_effector(Q0) + np.array([0.1, -0.1, 0.05, 0.0, 0.0, 0.1]), np.zeros(6), np.zeros(6))
     dyn = py.dynamics
     states = [(Q0.copy(), np.zeros(8)), (Q0.copy(), np.zeros(8))]

@@ -6,25 +6,11 @@ import math
 import numpy as np
 import pytest
 
-from quadmanip_control.controller import Controller
 from quadmanip_model import compiled
-from quadmanip_model.params import Params
 
 pytestmark = pytest.mark.skipif(not compiled.AVAILABLE, reason='numba not importable')
 
 Q0 = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, -1.2, 0.3])
-
-
-def _pair(monkeypatch, **overrides):
-    """The same controller twice: Python paths, compiled paths; both reset at Q0."""
-    out = []
-    for flag in ('0', '1'):
-        monkeypatch.setenv('QUADMANIP_COMPILED', flag)
-        c = Controller(Params.load(), **overrides)
-        c.reset(Q0)
-        out.append(c)
-    assert out[0].impedance._kernel_args is None and out[1].impedance._kernel_args is not None
-    return out
 
 
 def _observable(st):
@@ -39,12 +25,13 @@ def _observable(st):
 
 @pytest.mark.parametrize('sigma_mode', ['smoothed', 'measured'])
 @pytest.mark.parametrize('inversion', ['decoupled', 'full'])
-def test_compiled_tick_equals_python_tick(monkeypatch, sigma_mode, inversion) -> None:
+def test_compiled_tick_equals_python_tick(controller_pair, sigma_mode, inversion) -> None:
     """From the same state, each tick gives the same outputs, state and counters (to round-off),
     over random measurements, references (angle errors that wrap) and wrench estimates, with a
     damping threshold that makes some ticks take the damped inverse; the stale and non-finite
     inputs in between are chosen in Python for both, and the stale-measurement ticks hold."""
-    py, cc = _pair(monkeypatch, sigma_mode=sigma_mode, inversion=inversion, jacobian_damping_threshold=0.3)
+    py, cc = controller_pair(Q0, 'impedance', sigma_mode=sigma_mode, inversion=inversion,
+                             jacobian_damping_threshold=0.3)
     rng = np.random.default_rng(8)
     chi0 = py.kin.end_effector(Q0)
     worst = 0.0
@@ -79,10 +66,10 @@ def test_compiled_tick_equals_python_tick(monkeypatch, sigma_mode, inversion) ->
     assert s.faults > 0
 
 
-def test_compiled_euler_singular_tick_holds(monkeypatch) -> None:
+def test_compiled_euler_singular_tick_holds(controller_pair) -> None:
     """At the end-effector pitch theta_e = 90 deg (base pitch 90 deg, arm straight) both paths hold
     the last ddzeta_des, count the fault and write the same chi_e."""
-    py, cc = _pair(monkeypatch)
+    py, cc = controller_pair(Q0, 'impedance')
     q = np.zeros(8)
     q[4] = math.pi / 2
     ref = (py.kin.end_effector(Q0), np.zeros(6), np.zeros(6))
