@@ -24,7 +24,8 @@ when the environment sets ``QUADMANIP_COMPILED=0`` (the Python path, for A/B mea
 keep their Python path and use these kernels only when ``enabled()``. Kernels are compiled on first
 call and cached on disk (numba ``cache=True``, next to this file); each core calls its kernel once at
 construction, and ``./quadmanip`` fills the cache after a build (``quadmanip_bringup.warm_kernels``,
-~11 s cold), so no node compiles in its control loop.
+~27 s cold for every kernel module since session 9; stale caches are cleared there too), so no
+node compiles in its control loop.
 
 Units: SI throughout (m, rad, kg, N, N m, s).
 """
