@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 
 from quadmanip_model.compiled import input_matrix, njit
 
@@ -72,10 +71,9 @@ def tick(q, dd, PN, B, zbuf, zcoef, sbuf, scoef, rf_buf, rf_coef, rf_enabled, mi
     ``rhs`` (6,) are scratch. Returns the bits THRUST_FLOOR | TILT_LIMIT | SINGULAR | U_NOT_FINITE."""
     flags = 0
     input_matrix(PN, q[3], q[4], q[5], B)
-    qz = np.empty(6)
-    for k in range(6):
-        qz[k] = q[_ZETA[k]]
-    _observe(zbuf, zcoef, qz)
+    for k in range(6):                       # the zeta sample into q_last, which _observe reads
+        zbuf[4, k] = q[_ZETA[k]]
+    _observe(zbuf, zcoef, zbuf[4])
     _observe(sbuf, scoef, q[4:6])
     for k in range(6):
         dq_hat[_ZETA[k]] = zbuf[5, k]

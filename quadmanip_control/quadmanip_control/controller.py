@@ -285,9 +285,8 @@ class ImpedanceStage:
 
     def _warm_kernel(self) -> None:
         """Compile or load compiled_impedance.tick now (never in a tick), on copies of the state."""
-        args = tuple(a.copy() if isinstance(a, np.ndarray) else a for a in self._kernel_args)
         z6 = np.zeros(6)
-        _compiled_imp.tick(z6, z6, z6, z6, self._zero2, *args)     # numba compiles every branch
+        _compiled_imp.tick(z6, z6, z6, z6, self._zero2, *compiled.warm_copies(self._kernel_args))     # numba compiles every branch
 
     @property
     def singular_count(self) -> int:
@@ -571,8 +570,7 @@ class DObStage:
 
     def _warm_kernel(self) -> None:
         """Compile or load compiled_dob.tick now (never in a tick), on copies of the state."""
-        args = tuple(a.copy() if isinstance(a, np.ndarray) else a for a in self._kernel_args)
-        _compiled_dob.tick(np.zeros(8), np.zeros(6), *args)
+        _compiled_dob.tick(np.zeros(8), np.zeros(6), *compiled.warm_copies(self._kernel_args))
 
     def _count_kernel_flags(self, flags: int) -> None:
         if flags & _compiled_dob.THRUST_FLOOR:

@@ -277,18 +277,9 @@ class ContactEstimator:
         """Compile or load compiled_estimator.tick now (never in a tick), on copies of the state."""
         args = self._kernel_args(np.zeros(NQ), np.zeros(NQ), True, self._svf.x, self._svf._xn, self.ftrls.h,
                                  self.ftrls.R_inv, self.ftrls._Pn, self.ftrls._chol_n)
-        copied = []
-        for a in args:
-            if isinstance(a, np.ndarray) and a.base is not None and a.base is self._Y:
-                copied.append(None)                     # the view of Y: rebuilt on the copy below
-            elif isinstance(a, np.ndarray):
-                copied.append(a.copy())
-            elif isinstance(a, tuple):
-                copied.append(tuple(b.copy() if isinstance(b, np.ndarray) else b for b in a))
-            else:
-                copied.append(a)
+        copied = list(compiled.warm_copies(args))
         iY = next(i for i, a in enumerate(args) if a is self._Y)
-        copied[iY + 1] = copied[iY][:, :self._n_reg]
+        copied[iY + 1] = copied[iY][:, :self._n_reg]    # the column view of Y, on the copy (its layout)
         _compiled_est.tick(*copied)
 
     # ---------------------------------------------------------------- read-only views

@@ -55,6 +55,20 @@ _JOINT_CODES = {'JointModelPX': (PRISMATIC, 0), 'JointModelPY': (PRISMATIC, 1),
                 'JointModelRY': (REVOLUTE, 1), 'JointModelRZ': (REVOLUTE, 2)}
 
 
+def warm_copies(args: tuple) -> tuple:
+    """Copies of a kernel's arguments for its warm-up call at construction (compile or load it there,
+    not in the first tick, without touching the real state): arrays, also inside tuples, copied; the
+    rest as is. A copy is C-contiguous: a strided view must be rebuilt by the caller, or the warm-up
+    compiles another signature than the ticks use."""
+    def one(a):
+        if isinstance(a, np.ndarray):
+            return a.copy()
+        if isinstance(a, tuple):
+            return tuple(one(b) for b in a)
+        return a
+    return tuple(one(a) for a in args)
+
+
 def enabled() -> bool:
     """True when the compiled kernels are to be used: numba importable and ``QUADMANIP_COMPILED`` not
     '0' (any other value, or unset, means on)."""

@@ -87,8 +87,8 @@ class Actuators:
 
     @staticmethod
     def checked(u: np.ndarray) -> np.ndarray:
-        """u as a float64 (6,) array; ValueError on a wrong shape or a non-finite entry."""
-        u = np.asarray(u, dtype=float)
+        """u as a C-contiguous float64 (6,) array; ValueError on a wrong shape or a non-finite entry."""
+        u = np.ascontiguousarray(u, dtype=float)
         if u.shape != (NU,):
             raise ValueError(f'actuator command must have shape ({NU},), got {u.shape}')
         if not all_finite(u):

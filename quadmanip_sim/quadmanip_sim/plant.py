@@ -403,8 +403,7 @@ class Plant:
             a, im, fo = self.actuators, self.input_map, self._forces
             self._latch_args = (a.lower, a.upper, a.scale, a.clip_low, a.clip_high, a.u_command, a.u_clipped,
                                 a.u_applied, im._PN, im.actuator_scale, im._kf, fo._spin, fo._Ir, fo._wB, P)
-            compiled_rhs.latch_input(np.zeros(6), True, *(b.copy() if isinstance(b, np.ndarray) else b
-                                                          for b in self._latch_args))
+            compiled_rhs.latch_input(np.zeros(6), True, *compiled.warm_copies(self._latch_args))
             P_warm = np.zeros(compiled_rhs.P_SIZE)
             P_warm[compiled_rhs.P_SCALE] = 1.0      # a valid input (s_M = 1): the whole kernel compiles
             compiled_rhs.truth_terms(ch, ws, P_warm, np.zeros(NX), np.zeros(compiled_rhs.TRUTH_SIZE))
@@ -500,7 +499,7 @@ class Plant:
             self.actuators.apply(u)
             f.set_input()
         else:                                   # the same in one compiled call
-            f._h = compiled_rhs.latch_input(np.ascontiguousarray(Actuators.checked(u)), f.gyro, *self._latch_args)
+            f._h = compiled_rhs.latch_input(Actuators.checked(u), f.gyro, *self._latch_args)
             f._wBl = f._wB.tolist()
         if f.switching:
             self._x_start[:] = self._x
