@@ -28,7 +28,8 @@ from typing import Iterable, Sequence
 #: every module that defines numba kernels (a change in any of them can change the others' code)
 KERNEL_MODULES = ('quadmanip_model.compiled', 'quadmanip_sim.compiled_rhs', 'quadmanip_control.compiled_qdd',
                   'quadmanip_control.compiled_dob', 'quadmanip_control.compiled_impedance',
-                  'quadmanip_estimation.compiled_ftrls', 'quadmanip_estimation.compiled_estimator')
+                  'quadmanip_control.compiled_reference', 'quadmanip_estimation.compiled_ftrls',
+                  'quadmanip_estimation.compiled_estimator')
 STAMP_NAME = 'quadmanip_kernel_sources.sha256'
 
 
@@ -86,13 +87,18 @@ def write_stamp(paths: Sequence[Path], stamp: Path) -> None:
 
 
 def warm() -> bool:
-    """Build the paper engine (compiling the kernels); False when the compiled path is off."""
+    """Build the paper engine and its reference (compiling the kernels); False when the compiled
+    path is off. The engine builds its reference only at the first tick of a run, so it is built here
+    too (``HelixQuinticReference`` compiles ``compiled_reference.sample`` at construction)."""
+    from quadmanip_control.reference import reference_from_scenario
     from quadmanip_model import compiled
 
     from .engine import Engine
     from .scenario import load
 
-    Engine(load('paper'))
+    scenario = load('paper')
+    Engine(scenario)
+    reference_from_scenario([0.0] * 6, scenario.data)
     return compiled.enabled()
 
 

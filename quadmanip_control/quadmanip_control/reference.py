@@ -30,7 +30,15 @@ from typing import Any, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
+from quadmanip_model import compiled
 from quadmanip_model.compiled import all_finite
+
+from . import compiled_reference
+
+if compiled.enabled():
+    # the engine and reference_node build the reference at the first tick (its start pose is the first
+    # measurement): load the kernel at import, so the construction's warm-up call costs ~µs, not ms
+    compiled_reference.warm()
 
 __all__ = ['DEFAULT_REFERENCE', 'HelixQuinticReference', 'ReferenceValidator', 'smoothstep5',
            'reference_from_scenario']
@@ -132,6 +140,13 @@ class HelixQuinticReference:
         self.wp_t = wps[:, 0].copy()
         self.wp_x = wps[:, 1:4].copy()
         self.t_end = max(self.t_end_helix, float(self.wp_t[-1]))
+        # the scalars of sample() as one float64 vector for the compiled kernel (fixed from here on)
+        self._kparams = compiled_reference.pack(self.t0, self.Tr, self.Tc, self.omega, self.R,
+                                                self.pitch / (2.0 * math.pi))
+        self._compiled = compiled.enabled()
+        if self._compiled:      # compile or load from numba's cache now, not at the first tick
+            compiled_reference.sample(*compiled.warm_copies((self.t0, self._kparams, self.wp_t, self.wp_x,
+                                                             self.chi0)))
 
     # ------------------------------------------------------------------------------------------
     def _phase(self, t: float) -> Tuple[float, float, float]:
@@ -165,7 +180,17 @@ class HelixQuinticReference:
         return xs[i] + d * S, d * (dS / T), d * (ddS / (T * T))
 
     def sample(self, t: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(chi_e,r, dchi_e,r, ddchi_e,r) at time t [s] (fresh (6,) arrays; SI units)."""
+        """(chi_e,r, dchi_e,r, ddchi_e,r) at time t [s] (fresh (6,) arrays; SI units): one compiled
+        call (``compiled_reference.sample``: the rows of a new (3, 6) array) when the kernels are
+        enabled, else ``_sample_python``; a NaN time takes the Python path too (as before)."""
+        t = float(t)
+        if self._compiled and t == t:
+            out = compiled_reference.sample(t, self._kparams, self.wp_t, self.wp_x, self.chi0)
+            return out[0], out[1], out[2]
+        return self._sample_python(t)
+
+    def _sample_python(self, t: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``sample`` in Python (the kernel's reference and the ``QUADMANIP_COMPILED=0`` path)."""
         phi, dphi, ddphi = self._phase(float(t))
         R, k = self.R, self.pitch / (2.0 * math.pi)
         c, s = math.cos(phi), math.sin(phi)
