@@ -318,6 +318,10 @@ VARIANTS = {
     "lean_local_bg": _variant("lean", _S, True, QUADMANIP_LOCAL_BACKGROUND="1"),
     # no compiled (numba) kernels: the plant's RK4 tick and Kinematics.evaluate on the Python path
     "lean_local_uncompiled": _variant("lean", _S, True, QUADMANIP_COMPILED="0"),
+    # the recorder in the controllers' process, a thread with its own loop (runner.recorder_host)
+    "lean_local_hosted": _variant("lean", _S, True, QUADMANIP_RECORDER_HOST="controllers"),
+    "lean_local_hosted_si": _variant("lean", _S, True, QUADMANIP_RECORDER_HOST="controllers",
+                                     QUADMANIP_SWITCH_INTERVAL="0.0005"),
     "lean_local_split": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split"),
     "lean_local_split_spin": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split", QUADMANIP_SPIN_US="1000"),
 }

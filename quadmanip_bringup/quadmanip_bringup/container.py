@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import sys
 
-NODES = ("plant", "impedance", "dob", "ftrls", "reference")
+NODES = ("plant", "impedance", "dob", "ftrls", "reference", "recorder")
 
 
 def factory(name: str):
@@ -29,7 +29,30 @@ def factory(name: str):
     if name == "reference":
         from quadmanip_control.reference_node import ReferenceNode
         return lambda s: ReferenceNode(s)
+    if name == "recorder":
+        return _hosted_recorder
     raise ValueError(f"unknown node {name!r}; known: {', '.join(NODES)}")
+
+
+def _hosted_recorder(_stopper):
+    """The recorder in this process, in its own thread (``recorder_node.HostedRecorder``). Python
+    switches between threads every ``sys.getswitchinterval()`` (5 ms by default) when both want to run;
+    ``QUADMANIP_SWITCH_INTERVAL`` [s] shortens that, so the control loop does not wait for the GIL behind
+    the recorder's writing for longer."""
+    import os
+
+    from quadmanip_ros.spin import OWN_LOOP_ATTR
+
+    from .recorder_node import HostedRecorder, Recorder, RecorderConfigError
+    interval = os.environ.get("QUADMANIP_SWITCH_INTERVAL")
+    if interval:
+        sys.setswitchinterval(float(interval))
+    try:
+        node = Recorder()
+    except RecorderConfigError as exc:
+        raise ValueError(str(exc)) from None
+    setattr(node, OWN_LOOP_ATTR, HostedRecorder(node))
+    return node
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -570,6 +570,93 @@ class MemoryProbe:
         return out
 
 
+def _lower_this_thread(nice: int) -> None:
+    """Lower the priority of the calling thread only (Linux: a thread id in PRIO_PROCESS); the DDS
+    threads, created with the node, keep the process's priority and go on filling the reader queues."""
+    if nice:
+        import threading
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(),
+                       os.getpriority(os.PRIO_PROCESS, 0) + nice)
+
+
+def record(executor: Executor, recorder: Recorder, stop: dict) -> dict[str, Any]:
+    """The recorder's life after construction, in the calling thread: announce it (``RECORDER_READY``),
+    take and write until ``stop`` has a ``signal`` (a second one -- ``count`` > 1 -- skips waiting for
+    ``expect_count``), drain, close the bag and print ``RECORDER_SUMMARY``. Returns the summary."""
+    _lower_this_thread(recorder.writer_nice)
+    probe = MemoryProbe.from_env()
+    if probe is not None:
+        recorder.create_timer(probe.after_s, probe.first, clock=Clock())
+    print("RECORDER_READY " + json.dumps({"bag": str(recorder.writer.directory),
+                                          "topics": sorted(recorder.received)}), flush=True)
+    summary: dict[str, Any] = {"failed": "not closed"}
+    try:
+        # a loop in Python: Python runs signal handlers only between bytecodes of the main
+        # thread, so the loop returns to Python at least every 0.05 s (spin_until_stopped).
+        # rclpy.experimental.EventsExecutor is not used: its spin_once raises SystemError for
+        # these raw subscriptions whose callback takes the message info, and its spin() never
+        # returns to Python for signals.
+        profile_dir = os.environ.get("QUADMANIP_PROFILE")   # cProfile of the loop, as spin.py does
+        if profile_dir:
+            import cProfile
+            prof = cProfile.Profile()
+            prof.enable()
+        spin_until_stopped(executor, recorder, stop)
+        if profile_dir:
+            prof.disable()
+            prof.dump_stats(os.path.join(profile_dir, f"recorder-{os.getpid()}.prof"))
+        recorder.note_stop()
+        drain(executor, recorder, abort=lambda: stop.get("count", 0) > 1)
+    finally:
+        summary = recorder.close()
+        print("RECORDER_SUMMARY " + json.dumps(summary), flush=True)
+        if probe is not None:
+            print("RECORDER_TRACEMALLOC " + json.dumps(probe.report()), flush=True)
+    return summary
+
+
+class HostedRecorder:
+    """The recorder inside another node process (``quadmanip_bringup.container ... recorder``; the
+    runner's ``QUADMANIP_RECORDER_HOST=controllers``): the same :class:`Recorder` with its own
+    executor and loop (:func:`record`) in a thread of that process, so that the topics published in
+    the process reach it without crossing a process boundary (Fast DDS delivers them in-process).
+    The host's loop does not spin it: :func:`quadmanip_ros.spin.run_nodes` calls :meth:`start` after
+    creating the nodes and :meth:`finish` after its own loop and drain, before destroying them."""
+
+    def __init__(self, recorder: Recorder):
+        import threading
+        self.node = recorder
+        self.stop: dict[str, int] = {}
+        self.summary: dict[str, Any] | None = None
+        self.error: BaseException | None = None
+        self._executor = SingleThreadedExecutor()
+        self._executor.add_node(recorder)
+        self._thread = threading.Thread(target=self._run, name="quadmanip_recorder", daemon=True)
+
+    def _run(self) -> None:
+        try:
+            self.summary = record(self._executor, self.node, self.stop)
+        except BaseException as exc:     # reported by finish(), in the host's thread
+            self.error = exc
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def finish(self, second: bool = False, timeout_s: float = 60.0) -> dict[str, Any] | None:
+        """Ask the loop to stop (as SIGINT does to the recorder process), wait for the bag to be
+        closed and return the summary (None if it did not finish in ``timeout_s``)."""
+        self.stop.setdefault("signal", signal.SIGINT)
+        self.stop["count"] = self.stop.get("count", 0) + (2 if second else 1)
+        if self._thread.ident is None:      # never started (the host failed first): close the bag here
+            self.summary = self.node.close()
+        else:
+            self._thread.join(timeout_s)
+        self._executor.remove_node(self.node)
+        if self.error is not None:
+            raise self.error
+        return self.summary
+
+
 def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv if argv is None else argv)
     # rclpy's own handlers would shut the context down before the last messages are taken; ours only
@@ -590,39 +677,9 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         executor = SingleThreadedExecutor()
         executor.add_node(recorder)
-        if recorder.writer_nice:
-            # this thread only (Linux: a thread id in PRIO_PROCESS); the DDS threads, created with the
-            # node, keep the process's priority and go on filling the reader queues
-            import threading
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(),
-                           os.getpriority(os.PRIO_PROCESS, 0) + recorder.writer_nice)
-        probe = MemoryProbe.from_env()
-        if probe is not None:
-            recorder.create_timer(probe.after_s, probe.first, clock=Clock())
-        print("RECORDER_READY " + json.dumps({"bag": str(recorder.writer.directory),
-                                              "topics": sorted(recorder.received)}), flush=True)
         try:
-            # a loop in Python: Python runs signal handlers only between bytecodes of the main
-            # thread, so the loop returns to Python at least every 0.05 s (spin_until_stopped).
-            # rclpy.experimental.EventsExecutor is not used: its spin_once raises SystemError for
-            # these raw subscriptions whose callback takes the message info, and its spin() never
-            # returns to Python for signals.
-            profile_dir = os.environ.get("QUADMANIP_PROFILE")   # cProfile of the loop, as spin.py does
-            if profile_dir:
-                import cProfile
-                prof = cProfile.Profile()
-                prof.enable()
-            spin_until_stopped(executor, recorder, stop)
-            if profile_dir:
-                prof.disable()
-                prof.dump_stats(os.path.join(profile_dir, f"recorder-{os.getpid()}.prof"))
-            recorder.note_stop()
-            drain(executor, recorder, abort=lambda: stop.get("count", 0) > 1)
+            summary = record(executor, recorder, stop)
         finally:
-            summary = recorder.close()
-            print("RECORDER_SUMMARY " + json.dumps(summary), flush=True)
-            if probe is not None:
-                print("RECORDER_TRACEMALLOC " + json.dumps(probe.report()), flush=True)
             executor.remove_node(recorder)
             recorder.destroy_node()
         return 1 if summary["failed"] else 0

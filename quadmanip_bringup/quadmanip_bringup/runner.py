@@ -84,6 +84,33 @@ def recorder_env(env: dict[str, str], logdir: pathlib.Path, depth: int,
     return {**env, PROFILES_ENV[0]: str(path)}, depth
 
 
+RECORDER_NODE = "quadmanip_recorder"      # recorder_node.NODE_NAME (not imported: it needs rclpy)
+
+
+def recorder_host(deploy: str, value: str | None = None) -> int | None:
+    """Where the recorder runs (``QUADMANIP_RECORDER_HOST``): ``process`` (default; its own process) or
+    ``controllers``: inside the deployment's first process without the plant (``single``: the only
+    one), as a thread with its own loop (``recorder_node.HostedRecorder``), so that the topics of that
+    process reach it without a process boundary. Returns the index of the hosting process group, or
+    None for its own process."""
+    value = (os.environ.get("QUADMANIP_RECORDER_HOST", "process") if value is None else value) or "process"
+    if value == "process":
+        return None
+    if value != "controllers":
+        raise RunError(f"QUADMANIP_RECORDER_HOST={value!r}: must be 'process' or 'controllers'")
+    groups = DEPLOYMENTS[deploy]
+    return next((i for i, g in enumerate(groups) if "plant" not in g), 0)
+
+
+def _ros_arg(value) -> str:
+    """A parameter value as ``-p name:=VALUE`` takes it (YAML)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (list, tuple)):
+        return "[" + ",".join(f"'{v}'" for v in value) + "]"
+    return str(value)
+
+
 def recorder_wake_period() -> str | None:
     """``QUADMANIP_RECORDER_WAKE_PERIOD`` (s) for the recorder's ``wake_period``, else None (its default:
     5 ms; the bench's ``*_wake0`` variants measure 0 beside it)."""
@@ -195,6 +222,11 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
             raise RunError(f"--kill {name}: no such node process in deployment {deploy!r} "
                            f"(processes: {', '.join(sorted(groups - {'plant'}))}); a single node needs "
                            "--deploy processes")
+    host = recorder_host(deploy) if record else None
+    if host is not None and kill:
+        raise RunError("--kill with QUADMANIP_RECORDER_HOST=controllers: killing a node process would kill "
+                       "the recorder it hosts and leave the bag unfinished; fault injection needs the "
+                       "recorder in its own process")
     killed: list[dict] = []
     import shutil
     import tempfile
@@ -218,53 +250,67 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
                 "-p", "graph_settle:=1.5",
                 "-p", f"wait_for_subscribers:={MEASUREMENT_SUBSCRIBERS if record else MEASUREMENT_SUBSCRIBERS - 1}"]
     procs: list[Proc] = []
+    rec_proc: Proc | None = None       # the process that records: the recorder's own, or its host's
     plan = cpu_plan() or {}
     t_start = time.monotonic()
     try:
         if record:
-            rec_topics = [f"{t.full()}:{t.type_name}" for t in recorded(clock)]
-            rec_cmd = [sys.executable, "-m", "quadmanip_bringup.recorder_node", "--ros-args",
-                       "-p", "use_sim_time:=" + ("true" if clock == "lockstep" else "false"),
-                       "-p", f"output:={out}", "-p", "topics:=[" + ",".join(f"'{t}'" for t in rec_topics) + "]"]
+            rec_params: dict = {"use_sim_time": clock == "lockstep", "output": str(out),
+                                "topics": [f"{t.full()}:{t.type_name}" for t in recorded(clock)]}
             if clock == "lockstep" and not kill:   # every 1 kHz topic carries one message per tick: drain until then
-                rec_cmd += ["-p", f"expect_count:={scenario.ticks}"]
+                rec_params["expect_count"] = scenario.ticks
             elif not kill:
                 # realtime: the plant publishes each of its topics once per tick, the controllers skip
                 # ticks; a recorder lagging at nice 10 may still be taking when told to stop, and
                 # "nothing new for 0.2 s" can come from a stall of the machine, not from the end
-                rec_cmd += ["-p", f"expect_count:={scenario.ticks}", "-p", "expect_topics:=["
-                            + ",".join(f"'{t.full()}'" for t in plant_published(clock)) + "]"]
+                rec_params["expect_count"] = scenario.ticks
+                rec_params["expect_topics"] = [t.full() for t in plant_published(clock)]
             # realtime: the recorder is off the control path; a lower CPU priority lets the plant and the
             # controllers run first when the cores are short, and its reader queues absorb the wait:
             # REALTIME_RECORDER_DEPTH messages per topic (1000, one second, lost ~490 per plant topic in
             # a 10-minute soak here; docs/performance.md, "Soak")
             depth = REALTIME_RECORDER_DEPTH if clock == "realtime" else T.DEPTH
-            rec_cmd += ["-p", f"qos_depth:={depth}", "-p", f"offered_depth:={T.DEPTH}"]
+            rec_params["qos_depth"], rec_params["offered_depth"] = depth, T.DEPTH
             # the nice value goes to the recorder's Python thread only (taking and writing): its DDS
             # threads, which move samples from the writers into those queues, keep priority 0. With the
             # whole process at nice 10 they too starved for over a second and the publishers' keep-last
             # 1000 histories dropped samples before the recorder had them (30 /clock messages in 600 s).
-            rec_nice = default_recorder_nice(clock) if recorder_nice is None else recorder_nice
-            rec_cmd += ["-p", f"writer_nice:={rec_nice}"]
+            rec_params["writer_nice"] = default_recorder_nice(clock) if recorder_nice is None else recorder_nice
             if recorder_wake_period() is not None:
-                rec_cmd += ["-p", f"wake_period:={float(recorder_wake_period())}"]
+                rec_params["wake_period"] = float(recorder_wake_period())
             rec_env, reserved = recorder_env(env, logdir, depth, recorded(clock))
-            rec = _start("recorder", rec_cmd, rec_env, logdir, cpus=plan.get("recorder"))
-            procs.append(rec)
-            deadline = time.monotonic() + 60
-            while "RECORDER_READY" not in rec.log.read_text(errors="replace"):
-                if rec.popen.poll() is not None or time.monotonic() > deadline:
-                    raise RunError(f"recorder failed to start:\n{_tail(rec.log)}")
-                time.sleep(0.05)
-        params_path, scen_path = scenario.write(out)
+            if host is None:
+                rec_cmd = [sys.executable, "-m", "quadmanip_bringup.recorder_node", "--ros-args",
+                           *[a for k, v in rec_params.items() for a in ("-p", f"{k}:={_ros_arg(v)}")]]
+                rec_proc = _start("recorder", rec_cmd, rec_env, logdir, cpus=plan.get("recorder"))
+                procs.append(rec_proc)
+                deadline = time.monotonic() + 60
+                while "RECORDER_READY" not in rec_proc.log.read_text(errors="replace"):
+                    if rec_proc.popen.poll() is not None or time.monotonic() > deadline:
+                        raise RunError(f"recorder failed to start:\n{_tail(rec_proc.log)}")
+                    time.sleep(0.05)
+            else:       # hosted by a node process: its parameters in a file of its own
+                import yaml
+                rec_params_path = logdir / "recorder.params.yaml"
+                rec_params_path.write_text(yaml.safe_dump({RECORDER_NODE: {"ros__parameters": rec_params}}),
+                                           encoding="utf-8")
+        # a hosted recorder creates the bag directory only when its host starts, and refuses a directory
+        # that is not empty: then the run's configuration waits in the logs and is copied at the end
+        params_path, scen_path = scenario.write(out if host is None else logdir / "config")
         plant_proc = None
-        for group in DEPLOYMENTS[deploy]:
+        for i, group in enumerate(DEPLOYMENTS[deploy]):
             name = "+".join(group)
-            cmd = [sys.executable, "-m", "quadmanip_bringup.container", *group, "--", *ros_args()]
-            p = _start(name, cmd, env, logdir, cpus=plan.get("plant" if "plant" in group else "controllers"))
+            args, p_env = ros_args(), env
+            if host == i:
+                group, name = [*group, "recorder"], name + "+recorder"
+                args, p_env = [*args, "--params-file", str(rec_params_path)], rec_env
+            cmd = [sys.executable, "-m", "quadmanip_bringup.container", *group, "--", *args]
+            p = _start(name, cmd, p_env, logdir, cpus=plan.get("plant" if "plant" in group else "controllers"))
             procs.append(p)
             if "plant" in group:
                 plant_proc = p
+            if host == i:
+                rec_proc = p
         # wait for the plant to finish the scenario; watch every process
         last = time.monotonic()
         while plant_proc.popen.poll() is None and "SCENARIO_COMPLETE" not in plant_proc.log.read_text(errors="replace"):
@@ -290,12 +336,12 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
         summary = {}
         if record:
             # stop the recorder first, while every writer is still alive to deliver what is in flight
-            rc = _stop(procs[0], timeout=60)
-            for line in procs[0].log.read_text(errors="replace").splitlines():
+            rc = _stop(rec_proc, timeout=60)
+            for line in rec_proc.log.read_text(errors="replace").splitlines():
                 if line.startswith("RECORDER_SUMMARY "):
                     summary = json.loads(line.split(" ", 1)[1])
             if rc != 0 or not summary:
-                raise RunError(f"recorder failed (exit {rc}):\n{_tail(procs[0].log)}")
+                raise RunError(f"recorder failed (exit {rc}):\n{_tail(rec_proc.log)}")
             if clock == "lockstep":
                 # nothing lost: in lockstep every 1 kHz topic carries exactly one message per tick
                 received = summary.get("received", {})
@@ -309,10 +355,11 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
                     raise RunError(f"the bag is incomplete: messages missing per topic {lost} "
                                    f"(received {received}, written {written})")
         for p in procs:
-            if p.name != "recorder":
+            if p is not rec_proc:
                 _stop(p)
         # the plant ran to the end but under its command failsafe: the bag is complete, the run failed
         result = {"wall_s": wall, "recorder": summary, "domain_id": lease.domain_id, "bag": str(out),
+                  "recorder_host": "+".join(DEPLOYMENTS[deploy][host]) if host is not None else None,
                   "killed": killed, "recorder_reserved": reserved if record else None}
         faults = [ln for ln in plant_proc.log.read_text(errors="replace").splitlines() if ln.startswith("PLANT_FAULT ")]
         if faults:
@@ -321,7 +368,7 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
         return result
     finally:
         for p in procs:
-            if p.name == "recorder" and p.popen.poll() is None:
+            if p is rec_proc and p.popen.poll() is None:
                 # an interrupted run: a second SIGINT tells the recorder not to wait for the lockstep
                 # message count (expect_count) that this run will not reach
                 try:
@@ -332,4 +379,7 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
             _stop(p, signal.SIGINT, timeout=10)
         lease.release()
         out.mkdir(parents=True, exist_ok=True)
+        if host is not None and params_path is not None:
+            for src in (params_path, scen_path):
+                shutil.copy2(src, out / src.name)
         shutil.move(str(logdir), str(out / "logs"))

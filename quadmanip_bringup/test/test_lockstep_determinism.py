@@ -67,3 +67,28 @@ def test_ros_graph_reproduces_inprocess_engine(tmp_path, inprocess, deploy):
     # nothing lost between publishers and the bag
     rec = res["recorder"]
     assert rec["written"] == rec["received"]
+
+
+@pytest.mark.parametrize("deploy", ["aircraft", "single"])
+def test_hosted_recorder_records_the_same_bag(tmp_path, inprocess, deploy, monkeypatch):
+    """QUADMANIP_RECORDER_HOST=controllers: the recorder runs in a node process (a thread of the
+    controllers' container; in `single` of the only one), not its own. The bag is the same: every loop
+    topic bit-identical to the in-process engine, nothing lost, and the run's configuration beside it."""
+    scenario, a = inprocess
+    monkeypatch.setenv("QUADMANIP_RECORDER_HOST", "controllers")
+    ros = tmp_path / "ros"
+    res = run_ros(scenario, ros, deploy=deploy)
+    host = "impedance+dob+ftrls+reference" if deploy == "aircraft" else "plant+impedance+dob+ftrls+reference"
+    assert res["recorder_host"] == host
+    logs = sorted(p.name for p in (ros / "logs").glob("*.log"))
+    assert logs == sorted(["plant.log", f"{host}+recorder.log"] if deploy == "aircraft" else [f"{host}+recorder.log"])
+    assert (ros / "params.yaml").is_file() and (ros / "scenario.yaml").is_file()
+    b = _sequences(ros)
+    ticks = int(round(DURATION * 1000))
+    for topic in (t for t in a if t != "/diagnostics"):
+        assert len(b[topic]) == ticks, f"{topic}: {len(b[topic])} messages, want one per tick"
+        first = next((i for i, (x, y) in enumerate(zip(a[topic], b[topic])) if x != y), None)
+        assert first is None, f"{topic}: differs from the in-process engine at message {first}"
+    rec = res["recorder"]
+    assert rec["written"] == rec["received"] and not rec["failed"]
+    assert not any(rec["dds_lost"].values())

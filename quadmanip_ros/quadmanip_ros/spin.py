@@ -56,6 +56,10 @@ class Stopper:
 
 
 LATEST_ONLY_ATTR = "quadmanip_latest_only"
+#: a node attribute: an object with ``start()`` and ``finish() -> dict | None`` that runs the node in its
+#: own thread and loop (the hosted recorder, ``quadmanip_bringup.recorder_node.HostedRecorder``);
+#: :func:`run_nodes` does not add such a node to its executor
+OWN_LOOP_ATTR = "quadmanip_own_loop"
 
 
 def latest_only(sub, on: bool = True):
@@ -169,13 +173,18 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     nodes = []
+    own: list = []          # the nodes with a loop of their own (OWN_LOOP_ATTR), not yet finished
     loop = None
     published = None
     try:
         for f in factories:
             nodes.append(f(stopper))
+        own = [getattr(n, OWN_LOOP_ATTR) for n in nodes if getattr(n, OWN_LOOP_ATTR, None) is not None]
         for n in nodes:
-            ex.add_node(n)
+            if getattr(n, OWN_LOOP_ATTR, None) is None:
+                ex.add_node(n)
+        for o in own:
+            o.start()
         publish_cost = os.environ.get("QUADMANIP_PUBLISH_COST", "0") == "1"
         published = count_publishes(nodes, cost=publish_cost)
         if executor == "lean":
@@ -204,6 +213,10 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
         t_end = time.monotonic() + (drain_s if stopper.exit_code == 0 else 0.0)
         while time.monotonic() < t_end:
             spin_once(0.02)
+        while own:          # the hosted nodes (recorder) finish while every node of the process lives
+            summary = own.pop(0).finish()
+            if (summary is None or summary.get("failed")) and stopper.exit_code == 0:
+                stopper.exit_code = 1
         if publish_cost:
             print("PUBLISH_COST " + json.dumps({t: {"wall_us": round(c[1] / c[0] / 1e3, 1), "cpu_us": round(c[2] / c[0] / 1e3, 1)}
                                                  for t, c in published.items() if c[0]}), flush=True)
@@ -214,9 +227,16 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
     finally:
         if published is not None:   # also when a node's fault ended the loop (e.g. the plant's state diverged)
             print("PUBLISHED " + json.dumps({t: c[0] for t, c in published.items()}), flush=True)
+        while own:          # a fault ended the loop: still close what they wrote (no waiting for counts)
+            try:
+                own.pop(0).finish(second=True)
+            except Exception as exc:
+                print(f"error while finishing a node with its own loop: {exc}", file=sys.stderr, flush=True)
         if loop is not None:
             loop.close()
         for n in nodes:
+            if getattr(n, OWN_LOOP_ATTR, None) is not None:
+                continue        # closed by its own loop (finish)
             close = getattr(n, "close", None)
             if close is not None:
                 try:

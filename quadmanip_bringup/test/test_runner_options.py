@@ -1,0 +1,42 @@
+"""The runner's placement options, without starting a graph."""
+from __future__ import annotations
+
+import pytest
+
+from quadmanip_bringup.runner import DEPLOYMENTS, RunError, _ros_arg, recorder_host
+
+
+def test_the_recorder_has_its_own_process_by_default(monkeypatch):
+    monkeypatch.delenv("QUADMANIP_RECORDER_HOST", raising=False)
+    assert all(recorder_host(d) is None for d in DEPLOYMENTS)
+    monkeypatch.setenv("QUADMANIP_RECORDER_HOST", "")
+    assert recorder_host("aircraft") is None
+
+
+@pytest.mark.parametrize("deploy, host", [("aircraft", ["impedance", "dob", "ftrls", "reference"]),
+                                          ("processes", ["impedance"]),
+                                          ("single", ["plant", "impedance", "dob", "ftrls", "reference"])])
+def test_controllers_hosts_it_in_the_first_process_without_the_plant(deploy, host, monkeypatch):
+    monkeypatch.setenv("QUADMANIP_RECORDER_HOST", "controllers")
+    assert DEPLOYMENTS[deploy][recorder_host(deploy)] == host
+
+
+def test_an_unknown_host_is_refused_with_the_choices():
+    with pytest.raises(RunError, match="'process' or 'controllers'"):
+        recorder_host("aircraft", "plant")
+
+
+def test_parameter_values_as_the_command_line_takes_them():
+    assert _ros_arg(True) == "true" and _ros_arg(False) == "false"
+    assert _ros_arg(["/a:pkg/msg/T", "/b:pkg/msg/U"]) == "['/a:pkg/msg/T','/b:pkg/msg/U']"
+    assert _ros_arg(30000) == "30000" and _ros_arg(0.005) == "0.005" and _ros_arg("/tmp/x") == "/tmp/x"
+
+
+def test_fault_injection_is_refused_with_a_hosted_recorder(tmp_path, monkeypatch):
+    """Killing the hosting process would take the recorder with it: refused before anything starts."""
+    from quadmanip_bringup.runner import run_ros
+    from quadmanip_bringup.scenario import load
+    monkeypatch.setenv("QUADMANIP_RECORDER_HOST", "controllers")
+    with pytest.raises(RunError, match="recorder in its own process"):
+        run_ros(load("paper", ["duration=1"]), tmp_path / "bag", kill={"impedance+dob+ftrls+reference": 0.5})
+    assert not (tmp_path / "bag").exists()
