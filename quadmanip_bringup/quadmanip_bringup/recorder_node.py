@@ -589,7 +589,6 @@ def record(executor: Executor, recorder: Recorder, stop: dict) -> dict[str, Any]
         recorder.create_timer(probe.after_s, probe.first, clock=Clock())
     print("RECORDER_READY " + json.dumps({"bag": str(recorder.writer.directory),
                                           "topics": sorted(recorder.received)}), flush=True)
-    summary: dict[str, Any] = {"failed": "not closed"}
     try:
         # a loop in Python: Python runs signal handlers only between bytecodes of the main
         # thread, so the loop returns to Python at least every 0.05 s (spin_until_stopped).

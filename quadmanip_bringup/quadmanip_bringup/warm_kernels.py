@@ -87,18 +87,14 @@ def write_stamp(paths: Sequence[Path], stamp: Path) -> None:
 
 
 def warm() -> bool:
-    """Build the paper engine and its reference (compiling the kernels); False when the compiled
-    path is off. The engine builds its reference only at the first tick of a run, so it is built here
-    too (``HelixQuinticReference`` compiles ``compiled_reference.sample`` at construction)."""
-    from quadmanip_control.reference import reference_from_scenario
+    """Build the paper engine (compiling the kernels; the reference's kernel compiles when
+    ``quadmanip_control.reference`` is imported); False when the compiled path is off."""
     from quadmanip_model import compiled
 
     from .engine import Engine
     from .scenario import load
 
-    scenario = load('paper')
-    Engine(scenario)
-    reference_from_scenario([0.0] * 6, scenario.data)
+    Engine(load('paper'))
     return compiled.enabled()
 
 
