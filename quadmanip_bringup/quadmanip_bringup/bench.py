@@ -99,20 +99,21 @@ def _stats(values: list[float]) -> dict[str, float]:
 
 
 # ---------------------------------------------------------------------------------------- engine
-def engine_rtf(scenario, record: bool, workdir: pathlib.Path) -> dict[str, Any]:
-    """Real-time factor of one in-process engine run (construction not timed)."""
+def engine_rtf(scenario, record: bool, workdir: pathlib.Path, fused: bool = True) -> dict[str, Any]:
+    """Real-time factor of one in-process engine run (construction not timed); ``fused=False``: every
+    tick through the stages' Python methods (no compiled_engine block)."""
     from .bagfile import BagWriter
     from .engine import Engine
 
     writer = BagWriter(workdir / "engine-rec") if record else None
     try:
         eng = Engine(scenario, writer)
-        res = eng.run()
+        res = eng.run(fused=fused)
     finally:
         if writer is not None:
             writer.close()
     out = {"sim_s": res.sim_s, "wall_s": res.wall_s, "real_time_factor": res.real_time_factor,
-           "us_per_tick": 1e6 * res.wall_s / max(res.ticks, 1)}
+           "us_per_tick": 1e6 * res.wall_s / max(res.ticks, 1), "fused_ticks": res.fused_ticks}
     if record:
         out["messages"] = int(sum(res.counts.values()))
     return out
@@ -597,6 +598,8 @@ def run_bench(quick: bool = False, deploys=DEPLOY_ORDER, engine_duration: float 
         if engine:
             log(f"bench: engine, no recording ({engine_duration:g} s sim)")
             result["engine"] = {"no_record": engine_rtf(sc_engine, False, work)}
+            log(f"bench: engine, no recording, per tick (no fused block) ({engine_duration:g} s sim)")
+            result["engine"]["no_record_per_tick"] = engine_rtf(sc_engine, False, work, fused=False)
             log(f"bench: engine, no recording, no compiled kernels ({engine_duration:g} s sim)")
             saved = {"QUADMANIP_COMPILED": os.environ.get("QUADMANIP_COMPILED")}
             os.environ["QUADMANIP_COMPILED"] = "0"
@@ -750,6 +753,10 @@ def markdown(r: dict[str, Any]) -> str:
                   "|---|---|---|---|---|",
                   f"| no recording | {e['no_record']['sim_s']:g} | {e['no_record']['wall_s']:.2f} | "
                   f"{e['no_record']['real_time_factor']:.2f}x | >= {TARGETS['engine']:g}x |",
+                  *([f"| no recording, per tick (`fused=False`: the stages' Python methods around their kernels) | "
+                     f"{e['no_record_per_tick']['sim_s']:g} | {e['no_record_per_tick']['wall_s']:.2f} | "
+                     f"{e['no_record_per_tick']['real_time_factor']:.2f}x | |"]
+                    if "no_record_per_tick" in e else []),
                   *([f"| no recording, no compiled kernels (`QUADMANIP_COMPILED=0`) | "
                      f"{e['no_record_uncompiled']['sim_s']:g} | {e['no_record_uncompiled']['wall_s']:.2f} | "
                      f"{e['no_record_uncompiled']['real_time_factor']:.2f}x | |"]

@@ -105,6 +105,7 @@ class EngineResult:
     sim_s: float
     counts: dict = field(default_factory=dict)
     faults: dict = field(default_factory=dict)
+    fused_ticks: int = 0        # ticks flown by the compiled block (compiled_engine), the rest per tick
 
     @property
     def real_time_factor(self) -> float:
@@ -160,7 +161,8 @@ class Engine:
     # ------------------------------------------------------------------ the loop
     def run(self, ticks: int | None = None, progress: Callable[[int, int, float], None] | None = None,
             on_tick: Callable[[int, dict], None] | None = None, outages: dict | None = None,
-            command_hold: float = DEFAULT_COMMAND_HOLD, realtime: RealtimeEffects | None = None) -> EngineResult:
+            command_hold: float = DEFAULT_COMMAND_HOLD, realtime: RealtimeEffects | None = None,
+            fused: bool = True) -> EngineResult:
         from collections import deque
 
         from quadmanip_ros import convert  # message filling shared with the nodes (no rclpy.init needed)
@@ -199,11 +201,37 @@ class Engine:
         F_prev = None
         gen = None
         ddq_des = np.zeros(8)
+        # the nominal ticks many at a time in one compiled call (compiled_engine; the same arithmetic),
+        # only without recording, outages, realtime effects and per-tick callback; loaded before t0
+        fuse = None
+        if fused and not rec and rt is None and not down and on_tick is None and n > 1:
+            from .compiled_engine import FusedTicks
+            fuse = FusedTicks.bind(plant, ctrl, est)
+            if fuse is not None:
+                fuse.warm()
         t0 = time.perf_counter()
         last_progress = t0
         u_last = np.zeros(6)
         status_ticks: dict[int, int] = {}
-        for k in range(n):
+        fused_ticks = 0
+        k = 0
+        while k < n:
+            if fuse is not None and k > 0 and F_prev is est.F_e_hat and not failsafe.active and fuse.ready():
+                done, _ = fuse.run(k, n - k, gen)       # 0: tick k's inputs need the per-tick path
+                if done:
+                    fused_ticks += done
+                    for s_, c_ in fuse.status_ticks().items():
+                        status_ticks[s_] = status_ticks.get(s_, 0) + c_
+                    k += done
+                    acc_status, u_status = imp.status, fuse.last_u_status
+                    u_last[:] = dob.u
+                    last_computed = k - 1
+                    if progress is not None:
+                        now = time.perf_counter()
+                        if now - last_progress >= 1.0 or k == n:
+                            last_progress = now
+                            progress(k, n, now - t0)
+                    continue
             ns = k * self.dt_ns
             q_meas = plant.measure()
             # 2. reference (the node samples k * dt with the same dt)
@@ -305,6 +333,7 @@ class Engine:
                 if now - last_progress >= 1.0 or k == n - 1:
                     last_progress = now
                     progress(k + 1, n, now - t0)
+            k += 1
         wall = time.perf_counter() - t0
         return EngineResult(ticks=n, wall_s=wall, sim_s=n * self.dt,
                             counts=(self.writer.counts() if rec else {}),
@@ -315,4 +344,5 @@ class Engine:
                                     "failsafe_hold_ticks": failsafe.hold_ticks_applied,
                                     "failsafe_hover_ticks": failsafe.hover_ticks_applied,
                                     "u_status_ticks": status_ticks, "uncomputed_ticks": uncomputed,
-                                    "catch_up_ticks": catch_up_ticks})
+                                    "catch_up_ticks": catch_up_ticks},
+                            fused_ticks=fused_ticks)

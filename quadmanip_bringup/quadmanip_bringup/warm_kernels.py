@@ -2,7 +2,8 @@
 
 Building the paper's engine constructs each core that owns a kernel (the plant's RK4 tick and truth,
 the three controller and estimator stages, ``Kinematics.evaluate``, ``Regressor.Y``, ``FTRLS.update``),
-and each compiles or loads its kernel at construction. Done once here, the first node or test that
+and each compiles or loads its kernel at construction; three ticks of it compile the engine's fused
+block (``compiled_engine.run_block``). Done once here, the first node or test that
 builds a core loads the cache in ~0.2 s instead of compiling for seconds.
 
 Stale caches: numba invalidates a cached kernel only when its *own* source file changes, not when a
@@ -29,7 +30,7 @@ from typing import Iterable, Sequence
 KERNEL_MODULES = ('quadmanip_model.compiled', 'quadmanip_sim.compiled_rhs', 'quadmanip_control.compiled_qdd',
                   'quadmanip_control.compiled_dob', 'quadmanip_control.compiled_impedance',
                   'quadmanip_control.compiled_reference', 'quadmanip_estimation.compiled_ftrls',
-                  'quadmanip_estimation.compiled_estimator')
+                  'quadmanip_estimation.compiled_estimator', 'quadmanip_bringup.compiled_engine')
 STAMP_NAME = 'quadmanip_kernel_sources.sha256'
 
 
@@ -88,13 +89,14 @@ def write_stamp(paths: Sequence[Path], stamp: Path) -> None:
 
 def warm() -> bool:
     """Build the paper engine (compiling the kernels; the reference's kernel compiles when
-    ``quadmanip_control.reference`` is imported); False when the compiled path is off."""
+    ``quadmanip_control.reference`` is imported) and fly it 3 ticks (tick 0 per tick, then the fused
+    block of ``compiled_engine``, which compiles there); False when the compiled path is off."""
     from quadmanip_model import compiled
 
     from .engine import Engine
     from .scenario import load
 
-    Engine(load('paper'))
+    Engine(load('paper')).run(ticks=3)
     return compiled.enabled()
 
 
