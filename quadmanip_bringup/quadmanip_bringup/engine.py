@@ -10,6 +10,11 @@ One tick k (t_k = k dt), exactly as the nodes do it:
 5. FTRLS: y_k, tau, tau_dis_hat -> F_e_hat (eq:SPRLS_*), used at tick k+1;
 6. plant: apply u_k (zero-order hold), integrate to t_{k+1}.
 
+Without recording, outages, realtime effects or ``on_tick`` (a sweep, the bench), the nominal ticks
+run many at a time in one compiled call (``compiled_engine``: the same kernels in the same order, bit
+for bit the per-tick path; ``run(fused=False)`` forces the per-tick path; ``EngineResult.fused_ticks``
+counts them). Tick 0 and any tick whose inputs the NaN policy must repair run per tick.
+
 With a `BagWriter` it records the same topics, as the same CDR bytes (the messages are filled by
 `quadmanip_ros.convert`, the code the nodes use), with log time = the sim time t_k.
 
