@@ -408,7 +408,12 @@ def test_recorder_counts_the_samples_dds_reports_lost(tmp_path, domain, recorder
     finally:
         staller.join()
         os.killpg(rec.proc.pid, signal.SIGCONT)
-    time.sleep(1.0)
+    # What the stall left unacknowledged is repaired, or reported lost, only when the reader hears the
+    # writer's next heartbeat; after the last write that is the periodic one, every 3 s by Fast DDS's
+    # default (WriterTimes::heartbeat_period). One second was too short on a loaded machine: the last
+    # samples then arrived 1-2 s after publishing ended and the balance missed them (4 of 15 runs with
+    # the cores busy; 0 of 12 with 4 s; issue 9, session 11 note).
+    time.sleep(4.0)
     assert rec.signal(signal.SIGINT) == 0, rec.output()
     summary = rec.summary()
     lost, received = summary["dds_lost"], summary["received"]
