@@ -35,6 +35,7 @@ from quadmanip_control import compiled_impedance as _imp
 from quadmanip_control.compiled_reference import fill as _ref_fill
 from quadmanip_estimation import compiled_estimator as _est
 from quadmanip_estimation.compiled_ftrls import ACCEPTED
+from quadmanip_model.compiled import _finite_1d as _finite  # the NaN policy's check (1-D float64)
 from quadmanip_model.compiled import njit
 from quadmanip_sim import compiled_rhs as _rhs
 
@@ -74,14 +75,6 @@ EST_NONFINITE_MEASUREMENT = 101
 EST_NONFINITE_TARGET = 102
 #: ``status_ticks`` has one row per u_status value below this
 N_STATUS = 256
-
-
-@njit(cache=True)
-def _finite(a):
-    for i in range(a.shape[0]):
-        if not math.isfinite(a[i]):
-            return False
-    return True
 
 
 @njit(cache=True)
