@@ -38,6 +38,7 @@ from quadmanip_estimation.compiled_ftrls import ACCEPTED
 from quadmanip_model.compiled import _finite_1d as _finite  # the NaN policy's check (1-D float64)
 from quadmanip_model.compiled import njit
 from quadmanip_sim import compiled_rhs as _rhs
+from quadmanip_sim.plant import REFINE
 
 #: why ``run_block`` returned (``stop[0]``)
 DONE = 0                  # all n ticks run
@@ -68,9 +69,8 @@ C_REFINED = 16            # Plant.refined_ticks
 C_EVALS = 17              # RK4.evaluations
 C_N_EVALS = 18            # _Forces.n_evals (switching contact, the last tick)
 C_N_ACTIVE = 19           # _Forces.n_active
-C_U_STATUS = 20           # u_status of the last tick
-C_T2J_SOLVED = 21         # 1 once a tick of the block ran eq:qdd_des (TaskToJoint.singular, s_min to update)
-C_SIZE = 22
+C_T2J_SOLVED = 20         # 1 once a tick of the block ran eq:qdd_des (TaskToJoint.singular, s_min to update)
+C_SIZE = 21
 EST_NONFINITE_MEASUREMENT = 101
 EST_NONFINITE_TARGET = 102
 #: ``status_ticks`` has one row per u_status value below this
@@ -158,7 +158,6 @@ def run_block(n, k0, dt, z, noise_on, std, mean, noise, x, q_meas,
             dob_status = status_hold
         cnt[C_DOB_STATUS] = dob_status
         u_status = dob_status | (acc_status & status_propagated)
-        cnt[C_U_STATUS] = u_status
         status_ticks[u_status] += 1
         # 5. FTRLS (ContactEstimator.step, the compiled normal tick)
         tgt = tau_dis_hat if est_dob_target else tau
@@ -263,6 +262,7 @@ class FusedTicks:
         self._dds = imp._dds_in if imp.cfg.sigma_mode == 'smoothed' else imp._zero2
         self._dob_target = est.cfg.target == 'dob'
         self._warmup = float(est.cfg.warmup_time)
+        self._refine = int(REFINE)
         ch, ws, P, counts = plant._tick_kernel
         self._rhs = (ch, ws, P, counts)
 
@@ -292,7 +292,7 @@ class FusedTicks:
             dob._kernel_args, dob.q, dob.q_last, imp.ddzeta_des, dob.u, dob.tau, dob.tau_dis_hat,
             est._kernel_static, est._kernel_ftrls, est._svf.x, est._svf._xn, self._dob_target, self._warmup,
             est.F_e_hat, ft.h, ft.R_inv, ft._Pn, ft._chol_n, ft._chol, ft._out, self._acc_out,
-            plant._latch_args, bool(f.gyro), ch, ws, P, counts, plant.substeps, _plant_refine(), bool(f.switching),
+            plant._latch_args, bool(f.gyro), ch, ws, P, counts, plant.substeps, self._refine, bool(f.switching),
             plant._x_start, *self._status, self._cnt, self._status_ticks, self._stop)
 
     def ready(self) -> bool:
@@ -304,11 +304,13 @@ class FusedTicks:
                 and est._svf.initialised)
 
     def run(self, k: int, n: int, gen) -> tuple[int, int]:
-        """Ticks k .. at most k + n - 1 with the reference ``gen`` (a ``HelixQuinticReference``) (n >= 1, at most BLOCK, not past the plant's next event).
-        Returns (ticks done, stop reason); DIVERGED / TUMBLED raise FloatingPointError as
-        ``Plant.step`` does, after the state is handed back."""
-        plant, imp, dob, est = self.plant, self.ctrl.impedance, self.ctrl.dob, self.est
-        ft, f, sensor, t2j = est.ftrls, plant._forces, plant.sensor, imp.t2j
+        """Ticks k .. at most k + n - 1 (n >= 1; at most BLOCK, not past the plant's next event) with
+        the reference ``gen`` (a compiled ``HelixQuinticReference``). Returns (ticks done, stop
+        reason); DIVERGED / TUMBLED raise FloatingPointError as ``Plant.step`` does, after the state
+        is handed back."""
+        if not getattr(gen, '_compiled', False):
+            raise TypeError(f'fused ticks need a compiled HelixQuinticReference, got {type(gen).__name__}')
+        plant, sensor = self.plant, self.plant.sensor
         nxt = plant.schedule.next_tick
         if nxt != -1:
             n = min(n, nxt - plant._tick)
@@ -321,13 +323,10 @@ class FusedTicks:
             z = np.zeros((0, 8))
         cnt = self._cnt
         cnt[:] = 0
-        cnt[C_EST_TICKS] = est.ticks
+        cnt[C_EST_TICKS] = self.est.ticks
         cnt[C_PLANT_TICK] = plant._tick
-        st = self._status_ticks
-        st[:] = 0
-        _rhs.pack(f, self._rhs[2])      # the held inputs in force (an event may have changed them)
-        if not getattr(gen, '_compiled', False):
-            raise TypeError(f'fused ticks need a compiled HelixQuinticReference, got {type(gen).__name__}')
+        self._status_ticks[:] = 0
+        _rhs.pack(plant._forces, self._rhs[2])      # the held inputs in force (an event may have changed them)
         done = self._call(n, k, z, gen._kparams, gen.wp_t, gen.wp_x, gen.chi0)
         reason = int(self._stop[0])
         if rng_state is not None and done < n:      # rewind: only the rows of the completed ticks drawn
@@ -335,12 +334,9 @@ class FusedTicks:
             if done:
                 sensor.rng.standard_normal((done, 8))
         self._hand_back(done, z)
-        if reason == DIVERGED:
-            raise FloatingPointError(f'plant state not finite at tick {plant._tick + 1}: {plant._x}')
-        if reason == TUMBLED:
-            raise FloatingPointError(f'pitch theta = {plant._x[4]:.6f} rad at tick {plant._tick + 1}: at the '
-                                     'ZYX Euler singularity (|theta| = 90 deg) where q cannot represent '
-                                     'the attitude; the flight has tumbled')
+        if reason in (DIVERGED, TUMBLED):
+            plant.check_state()             # raises Plant.step's error on the same state
+            raise AssertionError(f'run_block stopped with reason {reason}, the state passes check_state')
         if reason in (BAD_DD, BAD_U):
             raise RuntimeError(f'fused engine tick {int(self._stop[1])}: '
                                f'{"ddzeta_des" if reason == BAD_DD else "u"} not finite, which the stages '
@@ -350,10 +346,6 @@ class FusedTicks:
     def status_ticks(self) -> dict[int, int]:
         """u_status -> ticks of the last block."""
         return {int(s): int(c) for s, c in enumerate(self._status_ticks) if c}
-
-    @property
-    def last_u_status(self) -> int:
-        return int(self._cnt[C_U_STATUS])
 
     def _hand_back(self, done: int, z: np.ndarray) -> None:
         """The Python objects' bookkeeping after a block (what their step methods would have set)."""
@@ -423,8 +415,3 @@ class FusedTicks:
 def _ftrls_reason(code: int) -> str:
     from quadmanip_estimation.compiled_ftrls import SKIP_REASONS
     return SKIP_REASONS[code]
-
-
-def _plant_refine() -> int:
-    from quadmanip_sim.plant import REFINE
-    return int(REFINE)

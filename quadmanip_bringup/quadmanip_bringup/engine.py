@@ -228,9 +228,7 @@ class Engine:
                     for s_, c_ in fuse.status_ticks().items():
                         status_ticks[s_] = status_ticks.get(s_, 0) + c_
                     k += done
-                    acc_status, u_status = imp.status, fuse.last_u_status
-                    u_last[:] = dob.u
-                    last_computed = k - 1
+                    last_computed = k - 1       # no gap for the next per-tick tick to catch up over
                     if progress is not None:
                         now = time.perf_counter()
                         if now - last_progress >= 1.0 or k == n:

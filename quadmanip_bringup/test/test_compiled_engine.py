@@ -152,8 +152,38 @@ def test_a_block_stopped_early_rewinds_the_noise_and_resumes(monkeypatch):
     assert_same(a, ra, b, rb)
 
 
-def test_no_fusion_when_recording_or_with_a_callback_or_outages():
+def test_no_fusion_when_recording_or_with_a_callback_or_outages(tmp_path):
+    from quadmanip_bringup.bagfile import BagWriter
     ov = ["duration=0.2"]
     _, r1 = fly(ov, fused=True, on_tick=lambda k, d: None)
     _, r2 = fly(ov, fused=True, outages={"estimator": (0.1, None)})
-    assert r1.fused_ticks == 0 and r2.fused_ticks == 0
+    writer = BagWriter(tmp_path / "rec")
+    try:
+        r3 = Engine(load("paper", ov), writer).run(fused=True)
+    finally:
+        writer.close()
+    assert r1.fused_ticks == 0 and r2.fused_ticks == 0 and r3.fused_ticks == 0
+    assert sum(r3.counts.values()) > 0
+
+
+def test_a_diverging_flight_raises_the_plants_error_at_the_same_tick(monkeypatch):
+    # a contact a million times stiffer at 0.3 s: the explicit RK4 at 1 ms blows up within ticks
+    ov = ["duration=1.0", "plant.events=[{time: 0.3, kind: environment, stiffness: [1e9, 1e9, 1e9, 1e9, 1e9, 1e9]}]"]
+    real, reasons = compiled_engine.run_block, []
+
+    def watched(*args):
+        done = real(*args)
+        reasons.append(int(args[-1][0]))
+        return done
+    monkeypatch.setattr(compiled_engine, "run_block", watched)
+    seen = {}
+    for fused in (False, True):
+        eng = Engine(load("paper", ov))
+        with pytest.raises(FloatingPointError) as err:
+            eng.run(fused=fused)
+        seen[fused] = (str(err.value), eng.plant.tick, snapshot(cores(eng)))
+    assert reasons[-1] in (compiled_engine.DIVERGED, compiled_engine.TUMBLED)     # found inside a block
+    assert seen[True][0] == seen[False][0]
+    assert seen[True][1] == seen[False][1] > 300
+    differ = [k for k in seen[False][2] if seen[False][2][k] != seen[True][2].get(k)]
+    assert not differ, f"{len(differ)} attributes differ, e.g. {differ[:8]}"

@@ -511,17 +511,22 @@ class Plant:
             self._x[:] = self._x_start
             self._integrate(self.substeps * REFINE)
             self.refined_ticks += 1
+        self.check_state()
+        self._tick += 1
+        self._truth_tick = -1
+        if self.schedule.next_tick != -1 and self.schedule.next_tick <= self._tick:
+            self._apply_events()
+        self.sensor.draw()
+
+    def check_state(self) -> None:
+        """FloatingPointError if the state integrated for tick k + 1 is not finite or at the ZYX
+        Euler singularity (|cos theta| < 1e-3): the checks at the end of ``step``."""
         if not compiled.all_finite(self._x):
             raise FloatingPointError(f'plant state not finite at tick {self._tick + 1}: {self._x}')
         if abs(math.cos(self._x[4])) < 1e-3:
             raise FloatingPointError(f'pitch theta = {self._x[4]:.6f} rad at tick {self._tick + 1}: at the '
                                      'ZYX Euler singularity (|theta| = 90 deg) where q cannot represent '
                                      'the attitude; the flight has tumbled')
-        self._tick += 1
-        self._truth_tick = -1
-        if self.schedule.next_tick != -1 and self.schedule.next_tick <= self._tick:
-            self._apply_events()
-        self.sensor.draw()
 
     @property
     def compiled(self) -> bool:
