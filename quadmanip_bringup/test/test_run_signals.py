@@ -21,8 +21,8 @@ pytestmark = pytest.mark.ros
 SIM_BEFORE_SIGNAL = 0.5   # [s] of sim time reached before the signal is sent
 
 
-def _start(out: Path, engine: str) -> tuple[subprocess.Popen, list[str]]:
-    cmd = [sys.executable, "-m", "quadmanip_bringup.cli", "run", "--duration", "60", "--engine", engine,
+def _start(out: Path, engine: str, duration: float = 60.0) -> tuple[subprocess.Popen, list[str]]:
+    cmd = [sys.executable, "-m", "quadmanip_bringup.cli", "run", "--duration", f"{duration:g}", "--engine", engine,
            "--out", str(out), "--no-report"]
     p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                          start_new_session=True)
@@ -120,3 +120,34 @@ def test_a_signal_to_the_bench_stops_the_nodes_it_started(tmp_path, sig):
     for pid in left:
         os.kill(pid, signal.SIGKILL)
     assert not left, "node processes outlived the bench"
+
+
+@pytest.mark.xfail(strict=True, reason="known gap (issue 9, session 11 note): lockstep has no flow control "
+                   "towards the recorder; a recorder stalled for longer than the writers' keep-last 1000 "
+                   "histories last loses messages and the runner fails the run")
+def test_a_stalled_recorder_loses_nothing_in_lockstep(tmp_path):
+    """Lockstep promises a complete bag: the recorder stopped (SIGSTOP) for 6 s in the middle of a
+    run, ~6000 ticks at this machine's lockstep rate, more than the 1000 samples a writer keeps."""
+    out = tmp_path / "bag"
+    p, lines = _start(out, "ros", duration=30.0)
+    try:
+        deadline = time.monotonic() + 120
+        while _sim_reached(lines) <= 0.0:          # the loop runs (the first progress line past 0 s)
+            assert p.poll() is None, "".join(lines[-30:])
+            assert time.monotonic() < deadline, "no progress:\n" + "".join(lines[-30:])
+            time.sleep(0.2)
+        recorders = [pid for pid in _processes_naming(str(out))
+                     if b"quadmanip_bringup.recorder_node" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+        assert len(recorders) == 1, recorders
+        os.kill(recorders[0], signal.SIGSTOP)
+        try:
+            time.sleep(6.0)
+        finally:
+            os.kill(recorders[0], signal.SIGCONT)
+        rc = p.wait(timeout=240)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    text = "".join(lines)
+    assert rc == 0 and "bag is incomplete" not in text, text[-3000:]
