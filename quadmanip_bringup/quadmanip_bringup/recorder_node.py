@@ -75,14 +75,9 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
-from quadmanip_ros.topics import RECORDER_PROGRESS as T_PROGRESS
-
 from . import mallocstats
 from .bagfile import BagError, BagWriter, Duration, QosProfile, qos_yaml
 from .definitions import DefinitionError, full_type_name
-
-#: [s, wall] how often the recorder publishes its progress (lockstep flow control)
-PROGRESS_PERIOD = 0.02
 
 NODE_NAME = "quadmanip_recorder"
 DEFAULT_EXCLUDE = ["/rosout", "/parameter_events"]
@@ -156,7 +151,6 @@ class Recorder(Node):
         self.declare_parameter("heap_trim_period", 1.0, ro)
         self.declare_parameter("writer_nice", 0, ro)
         self.declare_parameter("wake_period", 0.005, ro)
-        self.declare_parameter("progress_topics", Parameter.Type.STRING_ARRAY, ro)
 
         try:
             specs = list(self.get_parameter("topics").value)
@@ -178,10 +172,6 @@ class Recorder(Node):
             self.expect_topics = [str(t) for t in self.get_parameter("expect_topics").value]
         except ParameterUninitializedException:
             self.expect_topics = []
-        try:
-            self.progress_topics = [str(t) for t in self.get_parameter("progress_topics").value]
-        except ParameterUninitializedException:
-            self.progress_topics = []
         self.malloc_stats_after = self._float("malloc_stats_after", 0.0, 86400.0)
         trim_period = self._float("heap_trim_period", 0.0, 3600.0)
         self._trim = HeapTrim(trim_period) if trim_period > 0 else None
@@ -205,11 +195,6 @@ class Recorder(Node):
         unknown = sorted(set(self.expect_topics) - {self.resolve_topic_name(n) for n, _ in topics})
         if unknown and topics:
             raise RecorderConfigError(f"parameter 'expect_topics': {unknown} are not among the recorded "
-                                      "'topics'")
-        self.progress_topics = [self.resolve_topic_name(t) for t in self.progress_topics]
-        unknown = sorted(set(self.progress_topics) - {self.resolve_topic_name(n) for n, _ in topics})
-        if unknown:
-            raise RecorderConfigError(f"parameter 'progress_topics': {unknown} are not among the recorded "
                                       "'topics'")
 
         self.qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
@@ -240,16 +225,6 @@ class Recorder(Node):
             self.writer.close()
             raise
         self.create_timer(0.05, self._on_timer)
-        self._progress_pub = None
-        if self.progress_topics:
-            # lockstep flow control: on the wall clock, since sim time stops while the plant holds
-            from std_msgs.msg import Int64
-            self._progress_msg = Int64()
-            self._progress_msg.data = -1
-            self._progress_pub = self.create_publisher(Int64, T_PROGRESS.full(), QoSProfile(
-                history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
-                durability=DurabilityPolicy.VOLATILE))
-            self.create_timer(PROGRESS_PERIOD, self._publish_progress, clock=Clock())
         if self._discover:
             self._discover_topics()
         if self.malloc_stats_after > 0:
@@ -381,14 +356,6 @@ class Recorder(Node):
             self.get_logger().error(f"writing the bag failed: {exc}")
         if self._discover and time.monotonic() - self._last_discovery >= self.discover_period:
             self._discover_topics()
-
-    def _publish_progress(self) -> None:
-        """``RECORDER_PROGRESS``: the last tick received on every ``progress_topics`` topic (each
-        carries one message a tick from tick 0, in lockstep), when it changed."""
-        last = min(self.received[t] for t in self.progress_topics) - 1
-        if last != self._progress_msg.data:
-            self._progress_msg.data = last
-            self._progress_pub.publish(self._progress_msg)
 
     def write_pending(self) -> None:
         """Write every message taken so far, in arrival order."""

@@ -45,9 +45,6 @@ def plant_published(clock: str) -> tuple:
     return PLANT_PUBLISHED if clock == "lockstep" else tuple(t for t in PLANT_PUBLISHED if t is not T.CLOCK)
 #: the recorder's keep-last depth per topic in realtime: 10 s at 1 kHz
 REALTIME_RECORDER_DEPTH = 10_000
-#: lockstep flow control: the plant runs at most this many ticks ahead of the recorder (half the
-#: writers' keep-last depth topics.DEPTH, which a lagging recorder would otherwise lose)
-RECORDER_WINDOW = 500
 # subscribers of sim/measurement: impedance, dob, ftrls, reference, recorder
 MEASUREMENT_SUBSCRIBERS = 5
 
@@ -251,11 +248,7 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
                 "-p", f"command_timeout:={command_timeout}", "-p", "wait_for_graph:=true",
                 "-p", f"graph_recorder:={'true' if record else 'false'}", "-p", "exit_on_complete:=false",
                 "-p", "graph_settle:=1.5",
-                "-p", f"recorder_window:={RECORDER_WINDOW if flow_control else 0}",
                 "-p", f"wait_for_subscribers:={MEASUREMENT_SUBSCRIBERS if record else MEASUREMENT_SUBSCRIBERS - 1}"]
-    # lockstep: the plant waits for a lagging recorder (plant_node, "flow control"), not with --kill,
-    # where a killed node's topics stop and the recorder's progress with them
-    flow_control = record and clock == "lockstep" and not kill
     procs: list[Proc] = []
     rec_proc: Proc | None = None       # the process that records: the recorder's own, or its host's
     plan = cpu_plan() or {}
@@ -266,8 +259,6 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
                                 "topics": [f"{t.full()}:{t.type_name}" for t in recorded(clock)]}
             if clock == "lockstep" and not kill:   # every 1 kHz topic carries one message per tick: drain until then
                 rec_params["expect_count"] = scenario.ticks
-            if flow_control:
-                rec_params["progress_topics"] = [t.full() for t in recorded(clock) if t.rate_hz >= 1000.0]
             elif not kill:
                 # realtime: the plant publishes each of its topics once per tick, the controllers skip
                 # ticks; a recorder lagging at nice 10 may still be taking when told to stop, and

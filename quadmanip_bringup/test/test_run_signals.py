@@ -122,14 +122,12 @@ def test_a_signal_to_the_bench_stops_the_nodes_it_started(tmp_path, sig):
     assert not left, "node processes outlived the bench"
 
 
-def test_flow_control_keeps_a_stalled_recorder_from_losing_the_writers_history(tmp_path):
-    """The recorder stopped (SIGSTOP) for 6 s in the middle of a lockstep run: ~6000 ticks at this
-    machine's lockstep rate, far more than the 1000 samples each writer keeps (topics.DEPTH).
-    Without flow control that lost ~3265 messages a topic (session 11). With it the plant holds its
-    tick while it is more than 500 ticks ahead of the recorder (plant_node, ``recorder_window``),
-    so no writer history overflows. What still goes missing (1-3 a topic in two runs, without a DDS
-    loss event) are samples in flight in shared memory when the process stopped; the runner reports
-    them (the bag is incomplete), and this test bounds them at a tenth of a writer's history."""
+@pytest.mark.xfail(strict=True, reason="known gap (issue 9, session 11 note): lockstep has no flow control "
+                   "towards the recorder; a recorder stalled for longer than the writers' keep-last 1000 "
+                   "histories last loses messages and the runner fails the run")
+def test_a_stalled_recorder_loses_nothing_in_lockstep(tmp_path):
+    """Lockstep promises a complete bag: the recorder stopped (SIGSTOP) for 6 s in the middle of a
+    run, ~6000 ticks at this machine's lockstep rate, more than the 1000 samples a writer keeps."""
     out = tmp_path / "bag"
     p, lines = _start(out, "ros", duration=30.0)
     try:
@@ -152,12 +150,4 @@ def test_flow_control_keeps_a_stalled_recorder_from_losing_the_writers_history(t
             os.killpg(p.pid, signal.SIGKILL)
             p.wait()
     text = "".join(lines)
-    assert rc == 0 or (rc == 1 and "the bag is incomplete" in text), text[-3000:]
-    holds = [int(m) for f in (out / "logs").glob("*.log")
-             for m in re.findall(r"'recorder_holds': (\d+)", f.read_text(errors="replace"))]
-    assert holds and holds[0] > 0, f"the plant never held for the recorder: {holds}"
-    with RosbagsReader(out) as reader:
-        counts = {c.topic: c.msgcount for c in reader.connections if c.topic != "/diagnostics"}
-    missing = {t: 30000 - n for t, n in counts.items()}
-    print(f"\nmissing after a 6 s recorder stall, {holds[0]} ticks held: {missing}")
-    assert len(counts) == 10 and all(0 <= m < 100 for m in missing.values()), missing
+    assert rc == 0 and "bag is incomplete" not in text, text[-3000:]

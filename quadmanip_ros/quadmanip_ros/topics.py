@@ -43,10 +43,6 @@ CONTACT_WRENCH_ESTIMATE = Topic("contact_wrench_estimate", "geometry_msgs/msg/Wr
 ENVIRONMENT_ESTIMATE = Topic("estimation/environment", "quadmanip_msgs/msg/EnvironmentEstimate", 1000.0,
                              "FTRLS estimate")
 DIAGNOSTICS = Topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", 1.0, "node health")
-#: lockstep flow control (not recorded): the last tick of which the recorder has every 1 kHz topic;
-#: the plant holds the next tick while it is more than ``recorder_window`` ticks ahead
-RECORDER_PROGRESS = Topic("recorder/progress", "std_msgs/msg/Int64", 50.0,
-                          "last tick fully received by the recorder (lockstep flow control)")
 
 ALL = (CLOCK, MEASUREMENT, GROUND_TRUTH, CONTACT_WRENCH_TRUE, REFERENCE, JOINT_ACCEL_CMD, ACTUATOR_CMD,
        DOB_OUTPUT, CONTACT_WRENCH_ESTIMATE, ENVIRONMENT_ESTIMATE, DIAGNOSTICS)

@@ -22,22 +22,12 @@ again (re-armed: it then waits for the command of the current tick, with the sam
 scenario runs to its end, and the plant then reports the fault (line ``PLANT_FAULT command failsafe
 ...`` before ``SCENARIO_COMPLETE``) and exits with code 3. `end` -- the lockstep run ends at the trip with exit code 3 (the earlier behaviour).
 
-Lockstep flow control towards a recorder (`recorder_window` [ticks], 0 = off, the default; the
-runner sets it when it records): the recorder publishes on `recorder/progress` (std_msgs/Int64) the
-last tick of which it has every 1 kHz topic; the plant holds tick k while k - progress >
-`recorder_window`, and publishes it when the recorder has caught up. The writers keep the last 1000
-samples of each topic (`topics.DEPTH`): without this a recorder stalled for more than that many
-ticks lost messages. If the recorder does not catch up within `recorder_timeout` [s, wall], flow
-control is switched off for the rest of the run (logged; what it misses is counted as lost).
-Counter `recorder_holds`: ticks held.
-
 Every command goes through an `InputGuard` (finite, |u| <= 1e3, increasing tick, not beyond the
 plant's current tick); a rejected one is counted (`rejected_commands`, by reason) and dropped.
 
 Parameters: the `robot`, `environment`, `wind`, `sensors` sections of the parameter file, plus
 `scenario_file`, `clock`, `duration`, `seed`, `command_timeout`, `realtime_command_timeout`,
-`command_hold`, `command_failsafe`, `wait_for_subscribers`, `start_timeout`, `recorder_window`,
-`recorder_timeout`.
+`command_hold`, `command_failsafe`, `wait_for_subscribers`, `start_timeout`.
 """
 from __future__ import annotations
 
@@ -58,7 +48,7 @@ from quadmanip_ros import diagnostics as diag
 from quadmanip_ros import topics
 from quadmanip_ros.parameters import DeclaredParams, choice, nonnegative, positive
 from quadmanip_ros.readiness import READY_QOS, READY_TOPIC, RUN_COMPLETE, RUN_STATE_TOPIC
-from std_msgs.msg import Int64, String
+from std_msgs.msg import String
 from quadmanip_ros.spin import Stopper, run_nodes
 from quadmanip_ros.supervised import U_MAX, make_guard
 from quadmanip_sim.failsafe import DEFAULT_COMMAND_HOLD, CommandFailsafe, nominal_hover_input
@@ -155,12 +145,11 @@ class PlantNode(Node):
             "command_timeout": 2.0, "wait_for_subscribers": 1, "start_timeout": 60.0,
             "wait_for_graph": False, "graph_recorder": False, "graph_settle": 0.5,
             "exit_on_complete": True, "realtime_command_timeout": 0.05, "command_hold": DEFAULT_COMMAND_HOLD,
-            "command_failsafe": "hold", "recorder_window": 0, "recorder_timeout": 30.0},
+            "command_failsafe": "hold"},
             runtime=("command_timeout", "realtime_command_timeout"),
             checks=[choice("clock", ("lockstep", "realtime")), positive("command_timeout"),
                     positive("realtime_command_timeout"), nonnegative("command_hold"),
-                    choice("command_failsafe", ("hold", "end")), nonnegative("recorder_window"),
-                    positive("recorder_timeout")])
+                    choice("command_failsafe", ("hold", "end"))])
         v = self.decl.value
         self.clock_mode = v("clock")
         if self.clock_mode not in ("lockstep", "realtime"):
@@ -208,16 +197,6 @@ class PlantNode(Node):
                                         lambda q: nominal_hover_input(self.plant.input_map, self.plant.dynamics, q))
         self._u_last = np.zeros(6)
         self._latched = None
-        # lockstep flow control towards the recorder (module docstring): hold tick k while the
-        # recorder's last complete tick is more than recorder_window behind
-        self._rec_window = int(v("recorder_window")) if self.clock_mode == "lockstep" else 0
-        self._rec_timeout = float(v("recorder_timeout"))
-        self._rec_progress = -1
-        self._held_since = None
-        self.counters["recorder_holds"] = 0
-        if self._rec_window:
-            self.create_subscription(Int64, topics.RECORDER_PROGRESS.full(), self._on_recorder_progress,
-                                     topics.reliable(10))
         self._period = diag.PeriodDeltas()
         self.diag = diag.DiagnosticsTask(self, self._diagnostics, stamp=lambda: self._m_clock.clock)
 
@@ -276,13 +255,6 @@ class PlantNode(Node):
                 self._stopper.stop("start timeout", EXIT_COMMAND_TIMEOUT)
             return
         self._apply_pending()
-        if self._held_since is not None and now - self._held_since > self._rec_timeout:
-            self.get_logger().error(
-                f"the recorder has not caught up within recorder_timeout = {self._rec_timeout} s (its last "
-                f"complete tick {self._rec_progress}, the plant at {self.plant.tick}): flow control off for "
-                "the rest of the run; messages it misses will be counted as lost")
-            self._rec_window = 0
-            self._release_held_tick()
         if self.clock_mode == "lockstep" and self._waiting_since is not None and not self.failsafe.active:
             if self.cmd_wd.expired(now, since=self._waiting_since):
                 self.counters["command_timeouts"] += 1
@@ -319,11 +291,6 @@ class PlantNode(Node):
             if self.plant.tick >= self.n_ticks:
                 self._finish()
                 return
-            if self._rec_window and self.plant.tick - self._rec_progress > self._rec_window:
-                self._held_since = time.monotonic()     # released by the recorder's progress
-                self._waiting_since = None
-                self.counters["recorder_holds"] += 1
-                return
             self._publish_tick()
             self._waiting_since = time.monotonic()
         else:
@@ -334,16 +301,6 @@ class PlantNode(Node):
             self.cmd_wd.feed(now)
             if self.failsafe.active:
                 self._rearm_failsafe()
-
-    def _on_recorder_progress(self, msg: Int64) -> None:
-        self._rec_progress = max(self._rec_progress, int(msg.data))
-        if self._held_since is not None and self.plant.tick - self._rec_progress <= self._rec_window:
-            self._release_held_tick()
-
-    def _release_held_tick(self) -> None:
-        self._held_since = None
-        self._publish_tick()
-        self._waiting_since = time.monotonic()
 
     def _apply_pending(self) -> None:
         """Between ticks (a timer callback): the timeouts that may change at run time."""
