@@ -33,8 +33,10 @@ import numpy as np
 from quadmanip_control import compiled_dob as _dob
 from quadmanip_control import compiled_impedance as _imp
 from quadmanip_control.compiled_reference import fill as _ref_fill
+from quadmanip_control.controller import FAULT_DD_NOT_FINITE, FAULT_EULER_SINGULAR, FAULT_U_NOT_FINITE
 from quadmanip_estimation import compiled_estimator as _est
-from quadmanip_estimation.compiled_ftrls import ACCEPTED
+from quadmanip_estimation.compiled_ftrls import ACCEPTED, SKIP_REASONS
+from quadmanip_estimation.estimator import SKIP_NONFINITE_MEASUREMENT, SKIP_NONFINITE_TARGET
 from quadmanip_model.compiled import _finite_1d as _finite  # the NaN policy's check (1-D float64)
 from quadmanip_model.compiled import njit
 from quadmanip_sim import compiled_rhs as _rhs
@@ -94,8 +96,8 @@ def run_block(n, k0, dt, z, noise_on, std, mean, noise, x, q_meas,
     FTRLS parts, ``Plant._latch_args``); h ... chol are the FTRLS arrays in the order the estimator
     passes them (``chol`` the factor not passed, swapped with ``chol_n`` on each accepted update);
     ``ftrls_out`` the FTRLS kernel's [eta, beta, |r|^2] (the last element of ``est_ftrls``), copied into
-    ``acc_out`` on each accepted update; u, tau, tau_dis_hat the DOb stage's outputs (arrays inside ``dob_args``). ``cnt`` (C_SIZE,) int64:
-    C_EST_TICKS and C_PLANT_TICK hold the absolute counts on entry, the other counters start at 0.
+    ``acc_out`` on each accepted update; u, tau, tau_dis_hat the DOb stage's outputs (arrays inside
+    ``dob_args``). ``cnt`` (C_SIZE,) int64: C_EST_TICKS and C_PLANT_TICK hold the absolute counts on entry, the other counters start at 0.
     Writes ``stop`` = [reason, tick] and returns the number of ticks completed."""
     stop[0] = DONE
     stop[1] = k0 + n
@@ -232,10 +234,9 @@ def run_block(n, k0, dt, z, noise_on, std, mean, noise, x, q_meas,
 
 
 # ---------------------------------------------------------------------------------------- Python side
-_IMP_FAULTS = {1: 'end-effector Euler angles singular', 2: 'ddzeta_des not finite'}
-_DOB_FAULT = 'u not finite (B6 singular or non-finite tau)'
-_EST_SKIPS = {EST_NONFINITE_MEASUREMENT: 'non-finite measurement',
-              EST_NONFINITE_TARGET: 'tau_dis_hat missing or non-finite'}
+_IMP_FAULTS = {1: FAULT_EULER_SINGULAR, 2: FAULT_DD_NOT_FINITE}
+_EST_SKIPS = {**SKIP_REASONS, EST_NONFINITE_MEASUREMENT: SKIP_NONFINITE_MEASUREMENT,
+              EST_NONFINITE_TARGET: SKIP_NONFINITE_TARGET}
 
 
 class FusedTicks:
@@ -250,7 +251,7 @@ class FusedTicks:
     def __init__(self, plant, ctrl, est):
         from quadmanip_model.supervision import STATUS_DAMPED, STATUS_HOLD, STATUS_PROPAGATED
         self.plant, self.ctrl, self.est = plant, ctrl, est
-        imp, dob, ft, f = ctrl.impedance, ctrl.dob, est.ftrls, plant._forces
+        imp = ctrl.impedance
         self._q_meas = np.zeros(8)
         self._ref_out = np.zeros((3, 6))
         self._ref_good = np.zeros((3, 6))
@@ -367,7 +368,7 @@ class FusedTicks:
         # DOb
         dob.faults += c[C_DOB_FAULTS]
         if c[C_DOB_FAULTS]:
-            dob.last_fault = _DOB_FAULT
+            dob.last_fault = FAULT_U_NOT_FINITE
         dob.sigma_ref.thrust_floor_count += c[C_THRUST_FLOOR]
         dob.sigma_ref.tilt_limit_count += c[C_TILT_LIMIT]
         dob.alloc.singular_count += c[C_ALLOC_SINGULAR]
@@ -379,7 +380,7 @@ class FusedTicks:
         ft.skipped += c[C_EST_SKIPPED]
         if c[C_EST_LAST_SKIP]:
             code = c[C_EST_LAST_SKIP]
-            ft.last_skip_reason = _EST_SKIPS.get(code) or _ftrls_reason(code)
+            ft.last_skip_reason = _EST_SKIPS[code]
         if c[C_FTRLS_SWAPS] % 2:
             ft.R_inv, ft._Pn = ft._Pn, ft.R_inv
             ft._chol, ft._chol_n = ft._chol_n, ft._chol
@@ -410,8 +411,3 @@ class FusedTicks:
             # tick's noise is drawn already (Plant.step draws it after the events): no event kind
             # touches the sensor or its generator
             plant._apply_events()
-
-
-def _ftrls_reason(code: int) -> str:
-    from quadmanip_estimation.compiled_ftrls import SKIP_REASONS
-    return SKIP_REASONS[code]

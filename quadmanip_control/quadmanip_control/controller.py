@@ -72,6 +72,11 @@ from .attitude import AttitudePD, ReferenceFilter, SigmaReference
 from .dob import DOb
 from .impedance import ImpedanceLaw, TaskToJoint
 
+#: the stages' ``last_fault`` texts (also set by the engine's fused block, quadmanip_bringup.compiled_engine)
+FAULT_EULER_SINGULAR = 'end-effector Euler angles singular'
+FAULT_DD_NOT_FINITE = 'ddzeta_des not finite'
+FAULT_U_NOT_FINITE = 'u not finite (B6 singular or non-finite tau)'
+
 #: rows of B(q) u delivered on the zeta axes z, psi, theta1, theta2 (tau_zeta[2:6]), in q order
 _Z_DELIVERED = np.array([2, 3, 6, 7])
 
@@ -364,7 +369,7 @@ class ImpedanceStage:
                 dds = self._measured_ddsigma(ddsigma)
             code = _compiled_imp.tick(chi_r, dchi_r, ddchi_r, F_used, dds, *self._kernel_args)
             if code == _compiled_imp.EULER_SINGULAR:
-                self._fault('end-effector Euler angles singular')
+                self._fault(FAULT_EULER_SINGULAR)
                 self.status = status | STATUS_HOLD
                 return self.ddzeta_des
             t2j = self.t2j                     # TaskToJoint.solve's bookkeeping
@@ -374,7 +379,7 @@ class ImpedanceStage:
                 t2j.singular_count += 1
             t2j.ddzeta_des[:] = t2j._x
             if code == _compiled_imp.NOT_FINITE:
-                self._fault('ddzeta_des not finite')
+                self._fault(FAULT_DD_NOT_FINITE)
         else:
             if not self._step_python(chi_r, dchi_r, ddchi_r, F_used, ddsigma):
                 self.status = status | STATUS_HOLD
@@ -457,7 +462,7 @@ class ImpedanceStage:
             self.kin.evaluate(self.q_fb, self.dq_quad_fb, ks)
         except ValueError:                                           # theta_e = +-90 deg (ZYX singular)
             self.chi_e[:] = ks.chi_e
-            self._fault('end-effector Euler angles singular')
+            self._fault(FAULT_EULER_SINGULAR)
             return False
         self.chi_e[:] = ks.chi_e
         np.dot(ks.Q_e_inv, np.dot(ks.J_v, self.dq_fb, out=self._v6), out=self.dchi_e)
@@ -468,7 +473,7 @@ class ImpedanceStage:
         if all_finite(out):
             self.ddzeta_des[:] = out
         else:
-            self._fault('ddzeta_des not finite')
+            self._fault(FAULT_DD_NOT_FINITE)
         return True
 
     # state vector: [q_last, dq_hat (vf), dq_quad (vf_quad), smoother y, dy]
@@ -580,7 +585,7 @@ class DObStage:
         if flags & _compiled_dob.SINGULAR:
             self.alloc.singular_count += 1
         if flags & _compiled_dob.U_NOT_FINITE:
-            self._fault('u not finite (B6 singular or non-finite tau)')
+            self._fault(FAULT_U_NOT_FINITE)
 
     @property
     def primed(self) -> bool:
@@ -725,10 +730,10 @@ class DObStage:
                 self.u[:] = u
                 self.u_safe[:] = u
             else:
-                self._fault('u not finite (B6 singular or non-finite tau)')
+                self._fault(FAULT_U_NOT_FINITE)
                 self.u[:] = self.u_safe
         else:
-            self._fault('ddzeta_des not finite')
+            self._fault(FAULT_DD_NOT_FINITE)
             zd.command(np.zeros(6))
             sd.command(np.zeros(2))
             self.u[:] = self.u_safe

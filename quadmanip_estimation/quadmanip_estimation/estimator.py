@@ -70,6 +70,10 @@ except Exception:  # pragma: no cover
 __all__ = ['ContactEstimator', 'EstimatorConfig', 'NQ']
 
 NQ = 8
+#: ``FTRLS.last_skip_reason`` of a tick the estimator skips before the update (also set by the
+#: engine's fused block, quadmanip_bringup.compiled_engine)
+SKIP_NONFINITE_MEASUREMENT = 'non-finite measurement'
+SKIP_NONFINITE_TARGET = 'tau_dis_hat missing or non-finite'
 
 # name: (default, kind, check) -- every key lives under `estimation.` in the parameter file
 _DEFAULTS: dict[str, tuple[Any, str]] = {
@@ -345,7 +349,7 @@ class ContactEstimator:
         if not (all_finite(q_meas) and all_finite(tau)):
             # the filters would be poisoned for ever: hold everything, count as a skipped update
             self.ftrls.skipped += 1
-            self.ftrls.last_skip_reason = 'non-finite measurement'
+            self.ftrls.last_skip_reason = SKIP_NONFINITE_MEASUREMENT
             self.accepted = False
             return self.F_e_hat
         kin, reg = self.kinematics, self.regressor
@@ -354,7 +358,7 @@ class ContactEstimator:
         else:
             if tau_dis_hat is None or not all_finite(tau_dis_hat):
                 self.ftrls.skipped += 1
-                self.ftrls.last_skip_reason = 'tau_dis_hat missing or non-finite'
+                self.ftrls.last_skip_reason = SKIP_NONFINITE_TARGET
                 self.accepted = False
                 return self.F_e_hat
             tgt = tau_dis_hat
