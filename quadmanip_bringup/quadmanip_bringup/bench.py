@@ -323,12 +323,14 @@ VARIANTS = {
     "lean_local_hosted": _variant("lean", _S, True, QUADMANIP_RECORDER_HOST="controllers"),
     "lean_local_hosted_si": _variant("lean", _S, True, QUADMANIP_RECORDER_HOST="controllers",
                                      QUADMANIP_SWITCH_INTERVAL="0.0005"),
+    # the recorder subscribing over DDS instead of reading the node processes' record taps (runner.recorder_tap)
+    "lean_local_dds": _variant("lean", _S, True, QUADMANIP_RECORDER_TAP="0"),
     "lean_local_split": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split"),
     "lean_local_split_spin": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split", QUADMANIP_SPIN_US="1000"),
 }
 BASELINE = "baseline"
-DEFAULT_VARIANTS = ("baseline", "events", "lean_sync", "lean_local")
-REALTIME_VARIANTS = ("baseline", "lean_local")
+DEFAULT_VARIANTS = ("baseline", "events", "lean_sync", "lean_local", "lean_local_dds")
+REALTIME_VARIANTS = ("baseline", "lean_local", "lean_local_dds")
 SOAK_VARIANT = "lean_local"
 # loop hops: (name, from topic, to topic, tick offset of 'to' relative to 'from')
 HOPS = (("impedance: measurement -> joint_accel_cmd", "/quadmanip/sim/measurement",

@@ -35,6 +35,16 @@ Run: ``python -m quadmanip_bringup.recorder_node --ros-args -p output:=DIR -p to
   CPU here than the takes (a VM exit, cold caches): 5 ms halved the recorder's CPU, 0.33-0.37 -> 0.17-0.22
   cores in lockstep and realtime (docs/performance.md, "Session 7"). ``qos_depth`` must hold four
   periods of a 1 kHz topic.
+- Record tap (``tap_fds``: pipe fds this process inherited; the runner's default): the listed
+  ``topics`` come from the node processes through pipes (``quadmanip_ros.tap``), not from DDS
+  subscriptions: a reader in another process costs each DDS publish ~100 µs on this machine
+  (docs/performance.md, "Session 12"). A thread at the process's priority (not ``writer_nice``) reads
+  the pipes every ``wake_period``; log time = when it read the frame, on the system clock, or with
+  ``tap_sim_time:=true`` on the sim time of the last tapped /clock frame (0 before the first), as a
+  ``use_sim_time`` recorder would; publish time = the system time at the publisher's tap. At the stop
+  the recorder reads until every pipe has ended (each node process writes an end frame with what it
+  published and dropped, in ``tap`` of the summary), at most ``tap_limit`` seconds, not after a second
+  signal.
 - Priority: ``writer_nice`` (0-19) lowers the priority of the recorder's Python thread (taking,
   writing) and not of its DDS threads, so that behind a busy control loop the samples still move
   from the publishers into the reader queues (``qos_depth``) while the writing waits.
@@ -57,7 +67,9 @@ from __future__ import annotations
 import importlib
 import json
 import os
+import select
 import signal
+import threading
 import sys
 import time
 from datetime import datetime, timezone
@@ -74,6 +86,8 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
+
+from quadmanip_ros.tap import FrameParser
 
 from . import mallocstats
 from .bagfile import BagError, BagWriter, Duration, QosProfile, qos_yaml
@@ -151,6 +165,9 @@ class Recorder(Node):
         self.declare_parameter("heap_trim_period", 1.0, ro)
         self.declare_parameter("writer_nice", 0, ro)
         self.declare_parameter("wake_period", 0.005, ro)
+        self.declare_parameter("tap_fds", Parameter.Type.INTEGER_ARRAY, ro)
+        self.declare_parameter("tap_sim_time", False, ro)
+        self.declare_parameter("tap_limit", 20.0, ro)
 
         try:
             specs = list(self.get_parameter("topics").value)
@@ -191,6 +208,18 @@ class Recorder(Node):
             seen.add(name)
         for _, type_name in topics:
             message_class(type_name)  # refuse an unknown type before the bag exists
+        try:
+            tap_fds = [int(f) for f in self.get_parameter("tap_fds").value]
+        except ParameterUninitializedException:
+            tap_fds = []
+        self.tap_limit = self._float("tap_limit", 0.0, 3600.0)
+        if tap_fds and not topics:
+            raise RecorderConfigError("parameter 'tap_fds': a tap carries the listed 'topics'; none are listed")
+        for fd in tap_fds:
+            try:
+                os.fstat(fd)
+            except OSError:
+                raise RecorderConfigError(f"parameter 'tap_fds': {fd} is not an open file descriptor") from None
         self.expect_topics = [self.resolve_topic_name(t) for t in self.expect_topics]
         unknown = sorted(set(self.expect_topics) - {self.resolve_topic_name(n) for n, _ in topics})
         if unknown and topics:
@@ -213,14 +242,26 @@ class Recorder(Node):
         self.malloc_first: dict[str, Any] | None = None
         self.malloc_stop: dict[str, Any] | None = None
         self._pending: list[tuple[str, bytes, int, int]] = []
+        self.tap: TapReader | None = None
         self._topic_subs: dict[str, Any] = {}
         self._topic_cls: dict[str, type] = {}
         self.failed: str | None = None
         self._discover = not topics
         self._last_discovery = -1e9
         try:
-            for name, type_name in topics:
-                self._subscribe(self.resolve_topic_name(name), type_name, self._offered_default, self.qos)
+            if tap_fds:
+                names = [self.resolve_topic_name(n) for n, _ in topics]
+                for name, (_, type_name) in zip(names, topics):
+                    self.writer.add_topic(name, type_name, self._offered_default)
+                    self.received[name] = 0
+                    self.dds_lost[name] = 0
+                    self.get_logger().info(f"recording {name} [{type_name}] from the tap")
+                self.tap = TapReader(tap_fds, names, self.received, self.wake_period,
+                                     sim_clock="/clock" if bool(self.get_parameter("tap_sim_time").value) else None)
+                self.tap.start()
+            else:
+                for name, type_name in topics:
+                    self._subscribe(self.resolve_topic_name(name), type_name, self._offered_default, self.qos)
         except BaseException:
             self.writer.close()
             raise
@@ -358,12 +399,20 @@ class Recorder(Node):
             self._discover_topics()
 
     def write_pending(self) -> None:
-        """Write every message taken so far, in arrival order."""
+        """Write every message taken so far, in arrival order (per source: DDS, each tap)."""
+        write = self.writer.write
+        if self.tap is not None:
+            frames = self.tap.frames
+            popleft = frames.popleft
+            for _ in range(len(frames)):       # the reading thread appends meanwhile: take what is there
+                topic, data, log_ns, pub_ns = popleft()
+                write(topic, data, log_ns, pub_ns)
+            if self.tap.error is not None and self.failed is None:
+                self.failed = self.tap.error
         if not self._pending:
             return
         batch = self._pending[:]
         del self._pending[:]
-        write = self.writer.write
         for topic, data, log_ns, pub_ns in batch:
             write(topic, data, log_ns, pub_ns)
 
@@ -382,6 +431,8 @@ class Recorder(Node):
 
     def close(self) -> dict[str, Any]:
         """Write what is pending, finalise the bag and return the summary."""
+        if self.tap is not None:
+            self.tap.stop()
         try:
             self.write_pending()
         except BagError as exc:
@@ -390,6 +441,8 @@ class Recorder(Node):
         summary = {"bag": str(self.writer.directory), "received": self.counts(),
                    "written": self.writer.counts(), "dds_lost": dict(self.dds_lost), "wakeups": self.wakeups,
                    "failed": self.failed}
+        if self.tap is not None:
+            summary["tap"] = self.tap.summary()
         if self.malloc_stats_after > 0:
             end = mallocstats.snapshot()
             last = self.malloc_stop or end
@@ -415,6 +468,11 @@ def drain(executor: Executor, recorder: Recorder, idle_s: float = 0.2, limit_s: 
     be complete): a sample whose first delivery failed only comes with the reliable protocol's repair,
     after the writer's next heartbeat, which can be later than ``idle_s``."""
     start = last_change = time.monotonic()
+    tap = getattr(recorder, "tap", None)
+    if tap is not None:     # every tapped process ends its stream when it exits: read until then
+        while not tap.ended() and not abort() and time.monotonic() - start < recorder.tap_limit:
+            executor.spin_once(timeout_sec=0.02)
+        recorder.write_pending()
     total = sum(recorder.received.values())
 
     expected = recorder.expect_topics or [t for t in recorder.received if t != "/diagnostics"]
@@ -486,6 +544,99 @@ def spin_until_stopped(executor: Executor, recorder: Recorder, stop: dict, perio
                 if now >= next_turn:
                     next_turn = now + period_s
                     executor.spin_once(timeout_sec=0)
+
+
+class TapReader:
+    """The recorder's side of the record tap (``quadmanip_ros.tap``): a thread that reads the pipes
+    ``fds`` every ``wake_period`` and queues (topic, CDR bytes, log ns, publish ns) in :attr:`frames`
+    for the writing thread. It is started before the writing thread lowers its priority
+    (``writer_nice``), so it keeps the process's: behind a busy loop the pipes are still emptied."""
+
+    def __init__(self, fds: list[int], topics: list[str], received: dict[str, int], wake_period: float,
+                 sim_clock: str | None = None):
+        from collections import deque
+        self.fds = list(fds)
+        self.topics = list(topics)
+        self.received = received
+        self.wake_period = wake_period
+        self.clock_index = self.topics.index(sim_clock) if sim_clock in self.topics else None
+        self.sim = sim_clock is not None
+        self.sim_ns = 0
+        self.frames: deque = deque()
+        self.parsers = {fd: FrameParser(len(self.topics)) for fd in self.fds}
+        self.open = set(self.fds)
+        self.wakeups = 0
+        self.error: str | None = None
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, name="quadmanip_tap", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def ended(self) -> bool:
+        """Every pipe has reached its end (the writers have exited or closed their taps)."""
+        return not self.open
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self._stop = True
+        if self._thread.ident is not None:
+            self._thread.join(timeout_s)
+
+    def _run(self) -> None:
+        poller = select.poll()
+        for fd in self.fds:
+            poller.register(fd, select.POLLIN | select.POLLHUP | select.POLLERR)
+        try:
+            while self.open and not self._stop:
+                events = poller.poll(50)
+                if not events:
+                    continue
+                woke = time.monotonic()
+                self.wakeups += 1
+                for fd, _ in events:
+                    self._read(fd, poller)
+                rest = woke + self.wake_period - time.monotonic()
+                if rest > 0 and self.open:
+                    time.sleep(rest)
+        except Exception as exc:     # reported by the writing thread (write_pending): the bag is not whole
+            self.error = f"reading the record tap failed: {exc!r}"
+            self.open.clear()
+
+    def _read(self, fd: int, poller) -> None:
+        try:
+            chunk = os.read(fd, 1 << 20)
+        except BlockingIOError:
+            return
+        if not chunk:
+            poller.unregister(fd)
+            self.open.discard(fd)
+            os.close(fd)
+            return
+        topics, received, append, clock_i = self.topics, self.received, self.frames.append, self.clock_index
+        now = time.time_ns()
+        for i, data, pub_ns in self.parsers[fd].feed(chunk):
+            topic = topics[i]
+            if self.sim:
+                if i == clock_i and len(data) >= 12:   # CDR header, int32 sec, uint32 nanosec
+                    sec, nsec = int.from_bytes(data[4:8], "little", signed=True), int.from_bytes(data[8:12], "little")
+                    self.sim_ns = sec * 1_000_000_000 + nsec
+                log_ns = self.sim_ns
+            else:
+                log_ns = now
+            append((topic, data, log_ns, pub_ns))
+            received[topic] += 1
+
+    def summary(self) -> dict[str, Any]:
+        """Per pipe whether it ended and the end frame's counts, and the totals over the pipes."""
+        published: dict[str, int] = {}
+        dropped: dict[str, int] = {}
+        for p in self.parsers.values():
+            for key, total in (("published", published), ("dropped", dropped)):
+                for t, n in ((p.end or {}).get(key) or {}).items():
+                    total[t] = total.get(t, 0) + int(n)
+        return {"pipes": len(self.fds), "ended": sum(p.end is not None for p in self.parsers.values()),
+                "open": len(self.open), "partial_bytes": sum(p.pending_bytes for p in self.parsers.values()),
+                "published": published, "dropped": dropped, "wakeups": self.wakeups, "error": self.error}
 
 
 class HeapTrim:

@@ -102,12 +102,24 @@ def recorder_host(deploy: str, value: str | None = None) -> int | None:
     return next((i for i, g in enumerate(groups) if "plant" not in g), 0)
 
 
+def recorder_tap(value: str | None = None) -> bool:
+    """Whether the recorder reads the node processes' topics through the record tap
+    (``quadmanip_ros.tap``; ``QUADMANIP_RECORDER_TAP``, default ``1``) or subscribes to them over DDS
+    (``0``). A DDS reader in another process costs every publish of the loop ~100 µs here; the tap,
+    a pipe per node process, costs the serialisation and a write (docs/performance.md, "Session 12")."""
+    value = (os.environ.get("QUADMANIP_RECORDER_TAP", "1") if value is None else value) or "1"
+    if value not in ("0", "1"):
+        raise RunError(f"QUADMANIP_RECORDER_TAP={value!r}: must be 0 or 1")
+    return value == "1"
+
+
 def _ros_arg(value) -> str:
     """A parameter value as ``-p name:=VALUE`` takes it (YAML)."""
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, (list, tuple)):
-        return "[" + ",".join(f"'{v}'" for v in value) + "]"
+        return "[" + ",".join(str(v) if isinstance(v, int) and not isinstance(v, bool) else f"'{v}'"
+                              for v in value) + "]"
     return str(value)
 
 
@@ -144,7 +156,7 @@ def cpu_plan(mode: str | None = None) -> dict[str, set] | None:
 
 
 def _start(name: str, cmd: list[str], env: dict, logdir: pathlib.Path, nice: int = 0,
-           cpus: set | None = None) -> Proc:
+           cpus: set | None = None, pass_fds: tuple = ()) -> Proc:
     log = logdir / f"{name}.log"
     f = open(log, "w")
     wrap = os.environ.get(f"QUADMANIP_WRAP_{name.upper()}", "") if name.isidentifier() else ""
@@ -158,7 +170,7 @@ def _start(name: str, cmd: list[str], env: dict, logdir: pathlib.Path, nice: int
         if cpus:
             os.sched_setaffinity(0, cpus)
     p = subprocess.Popen(cmd, env=env, stdout=f, stderr=subprocess.STDOUT, start_new_session=True,
-                         preexec_fn=pre if (nice or cpus) else None)
+                         preexec_fn=pre if (nice or cpus) else None, pass_fds=pass_fds)
     return Proc(name, p, log)
 
 
@@ -223,6 +235,7 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
                            f"(processes: {', '.join(sorted(groups - {'plant'}))}); a single node needs "
                            "--deploy processes")
     host = recorder_host(deploy) if record else None
+    tap = record and host is None and recorder_tap()
     if host is not None and kill:
         raise RunError("--kill with QUADMANIP_RECORDER_HOST=controllers: killing a node process would kill "
                        "the recorder it hosts and leave the bag unfinished; fault injection needs the "
@@ -246,17 +259,31 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
                 "-p", f"scenario_file:={scen_path}", "-p", f"clock:={clock}",
                 "-p", f"duration:={scenario.duration}", "-p", f"seed:={scenario.seed}",
                 "-p", f"command_timeout:={command_timeout}", "-p", "wait_for_graph:=true",
-                "-p", f"graph_recorder:={'true' if record else 'false'}", "-p", "exit_on_complete:=false",
-                "-p", "graph_settle:=1.5",
-                "-p", f"wait_for_subscribers:={MEASUREMENT_SUBSCRIBERS if record else MEASUREMENT_SUBSCRIBERS - 1}"]
+                # the start-up barrier counts the recorder's DDS readers; a tapped recorder has none
+                "-p", f"graph_recorder:={'true' if record and not tap else 'false'}",
+                "-p", "exit_on_complete:=false", "-p", "graph_settle:=1.5",
+                "-p", f"wait_for_subscribers:={MEASUREMENT_SUBSCRIBERS if record and not tap else MEASUREMENT_SUBSCRIBERS - 1}"]
     procs: list[Proc] = []
     rec_proc: Proc | None = None       # the process that records: the recorder's own, or its host's
     plan = cpu_plan() or {}
     t_start = time.monotonic()
+    pipes: list[tuple[int, int]] = []      # the record tap: (read fd, write fd) per node process
+    mine: set[int] = set()                 # those of its fds this process still has open
+
+    def close_fd(fd: int) -> None:
+        if fd in mine:
+            mine.discard(fd)
+            os.close(fd)
     try:
         if record:
-            rec_params: dict = {"use_sim_time": clock == "lockstep", "output": str(out),
+            rec_params: dict = {"use_sim_time": clock == "lockstep" and not tap, "output": str(out),
                                 "topics": [f"{t.full()}:{t.type_name}" for t in recorded(clock)]}
+            if tap:
+                from quadmanip_ros.tap import make_pipe
+                pipes = [make_pipe() for _ in DEPLOYMENTS[deploy]]
+                mine.update(fd for pair in pipes for fd in pair)
+                rec_params["tap_fds"] = [r for r, _ in pipes]
+                rec_params["tap_sim_time"] = clock == "lockstep"
             if clock == "lockstep" and not kill:   # every 1 kHz topic carries one message per tick: drain until then
                 rec_params["expect_count"] = scenario.ticks
             elif not kill:
@@ -282,8 +309,11 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
             if host is None:
                 rec_cmd = [sys.executable, "-m", "quadmanip_bringup.recorder_node", "--ros-args",
                            *[a for k, v in rec_params.items() for a in ("-p", f"{k}:={_ros_arg(v)}")]]
-                rec_proc = _start("recorder", rec_cmd, rec_env, logdir, cpus=plan.get("recorder"))
+                rec_proc = _start("recorder", rec_cmd, rec_env, logdir, cpus=plan.get("recorder"),
+                                  pass_fds=tuple(r for r, _ in pipes))
                 procs.append(rec_proc)
+                for r, _ in pipes:      # the recorder's now: the pipes end when the node processes exit
+                    close_fd(r)
                 deadline = time.monotonic() + 60
                 while "RECORDER_READY" not in rec_proc.log.read_text(errors="replace"):
                     if rec_proc.popen.poll() is not None or time.monotonic() > deadline:
@@ -305,7 +335,18 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
                 group, name = [*group, "recorder"], name + "+recorder"
                 args, p_env = [*args, "--params-file", str(rec_params_path)], rec_env
             cmd = [sys.executable, "-m", "quadmanip_bringup.container", *group, "--", *args]
-            p = _start(name, cmd, p_env, logdir, cpus=plan.get("plant" if "plant" in group else "controllers"))
+            fds: tuple = ()
+            if tap:
+                w = pipes[i][1]
+                # a full pipe spills into the node process's memory; past the spill's limit (256 MiB)
+                # lockstep waits for the recorder (nothing lost), realtime drops and counts
+                p_env = {**p_env, "QUADMANIP_TAP_FD": str(w), "QUADMANIP_TAP_FULL": "block" if clock == "lockstep" else "drop",
+                         "QUADMANIP_TAP_TOPICS": ",".join(t.full() for t in recorded(clock))}
+                fds = (w,)
+            p = _start(name, cmd, p_env, logdir, cpus=plan.get("plant" if "plant" in group else "controllers"),
+                       pass_fds=fds)
+            if tap:
+                close_fd(pipes[i][1])
             procs.append(p)
             if "plant" in group:
                 plant_proc = p
@@ -334,8 +375,13 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
             raise RunError(f"plant exited with code {code}:\n{_tail(plant_proc.log)}")
         wall = time.monotonic() - t_start
         summary = {}
+        if record and tap:
+            # the tap: the node processes first; each ends its pipe, and the recorder reads to the ends
+            for p in procs:
+                if p is not rec_proc:
+                    _stop(p)
         if record:
-            # stop the recorder first, while every writer is still alive to deliver what is in flight
+            # DDS: stop the recorder first, while every writer is still alive to deliver what is in flight
             rc = _stop(rec_proc, timeout=60)
             for line in rec_proc.log.read_text(errors="replace").splitlines():
                 if line.startswith("RECORDER_SUMMARY "):
@@ -349,6 +395,9 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
                 lost = {t.full(): scenario.ticks - int(written.get(t.full(), 0))
                         for t in RECORDED if t.rate_hz >= 1000.0}
                 lost = {k: v for k, v in lost.items() if v != 0}
+                t_sum = summary.get("tap") or {}
+                if t_sum.get("dropped") and not killed:
+                    raise RunError(f"the record tap dropped messages: {t_sum['dropped']}")
                 if killed:  # the killed nodes' topics end early: expected, reported, not a failure
                     summary["missing_after_kill"] = lost
                 elif lost or received != written:
@@ -367,6 +416,8 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
                              result)
         return result
     finally:
+        for fd in list(mine):
+            close_fd(fd)
         for p in procs:
             if p is rec_proc and p.popen.poll() is None:
                 # an interrupted run: a second SIGINT tells the recorder not to wait for the lockstep

@@ -29,12 +29,12 @@ DEADLINE_S = 30.0  # failure bound only: discovery on a loaded machine
 class Recorder:
     """A recorder process; its stdout is collected by a thread so that it never blocks on a full pipe."""
 
-    def __init__(self, env: dict[str, str], *params: str):
+    def __init__(self, env: dict[str, str], *params: str, pass_fds: tuple = ()):
         args = [sys.executable, "-m", "quadmanip_bringup.recorder_node", "--ros-args"]
         for p in params:
             args += ["-p", p]
         self.proc = subprocess.Popen(args, env=env, start_new_session=True, stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, text=True)
+                                     stderr=subprocess.STDOUT, text=True, pass_fds=pass_fds)
         self.lines: list[str] = []
         self._ready = threading.Event()
         self._reader = threading.Thread(target=self._read, daemon=True)
@@ -442,3 +442,63 @@ def test_summary_has_the_allocator_early_and_at_the_end(tmp_path, domain, record
         assert snap["arenas"] == len(snap["arena_kB"]) >= 1 and snap["in_use_kB"] > 0
         assert snap["pymalloc"]["arenas"] >= 1 and snap["process"]["rss_anon"] > 0
     assert m["difference"]["in_use_kB"] == m["stop"]["in_use_kB"] - m["first"]["in_use_kB"]
+
+
+def _tap_frames(tap, ticks: range) -> None:
+    """Per tick: /clock (sim time k ms), the measurement, and every other tick the wrench, as the
+    node processes' taps send them (CDR bytes from rclpy's serializer)."""
+    from geometry_msgs.msg import WrenchStamped
+    from rclpy.serialization import serialize_message
+    from rosgraph_msgs.msg import Clock
+
+    from quadmanip_msgs.msg import Measurement
+    names = list(TOPICS)
+    clock, meas, wrench = Clock(), Measurement(), WrenchStamped()
+    for k in ticks:
+        clock.clock.sec, clock.clock.nanosec = divmod(k * 1_000_000, 1_000_000_000)
+        tap.put(names.index("/clock"), serialize_message(clock), time.time_ns())
+        meas.tick = k
+        tap.put(names.index("/qm/measurement"), serialize_message(meas), time.time_ns())
+        if k % 2 == 0:
+            wrench.wrench.force.z = float(k)
+            tap.put(names.index("/qm/wrench"), serialize_message(wrench), time.time_ns())
+
+
+def test_recorder_reads_the_tap_to_its_end_after_the_signal(tmp_path, domain, recorders):
+    """The record tap (quadmanip_ros.tap): the listed topics come through a pipe, not DDS. After
+    SIGINT the recorder keeps reading until the writer has ended its stream; log time follows the
+    tapped /clock (``tap_sim_time``); the summary carries the writer's own counts."""
+    from quadmanip_ros.tap import RecordTap, make_pipe
+    r, w = make_pipe()
+    bag = tmp_path / "tapped"
+    rec = Recorder(dict(os.environ), f"output:={bag}", topic_params(), f"tap_fds:=[{r}]", "tap_sim_time:=true",
+                   pass_fds=(r,))
+    recorders.append(rec)
+    os.close(r)
+    rec.wait_ready()
+    tap = RecordTap(w, list(TOPICS), "block")
+    _tap_frames(tap, range(0, 1000))
+    os.killpg(rec.proc.pid, signal.SIGINT)
+    time.sleep(0.5)                      # stopped, but the stream has not ended: it must still read
+    _tap_frames(tap, range(1000, 1500))
+    assert rec.proc.poll() is None, rec.output()
+    assert tap.close()
+    assert rec.proc.wait(timeout=DEADLINE_S) == 0, rec.output()
+    rec._reader.join(timeout=5)
+    summary = rec.summary()
+    assert summary["written"] == expected(1500), rec.output()
+    assert summary["tap"]["ended"] == 1 and summary["tap"]["open"] == 0 and summary["tap"]["partial_bytes"] == 0
+    assert summary["tap"]["published"] == expected(1500) and not summary["tap"]["dropped"]
+    assert measurement_ticks(bag) == list(range(1500))
+    # each measurement came right after the /clock of its tick: logged at that sim time
+    times = [m.log_time_ns for m in BagReader(bag).messages(["/qm/measurement"])]
+    assert times == [k * 1_000_000 for k in range(1500)]
+    assert first_ticks(bag) == {"/clock": 0, "/qm/measurement": 0, "/qm/wrench": 0}
+
+
+def test_tap_fds_must_be_open_descriptors(tmp_path, domain, recorders):
+    rec = Recorder(dict(os.environ), f"output:={tmp_path / 'x'}", topic_params(), "tap_fds:=[987]")
+    recorders.append(rec)
+    assert rec.proc.wait(timeout=DEADLINE_S) == 2
+    rec._reader.join(timeout=5)
+    assert "'tap_fds': 987 is not an open file descriptor" in rec.output()

@@ -1,5 +1,6 @@
 """SIGINT or SIGTERM to `quadmanip run` finalises the bag (issue 'Reliability'): the runner stops the
-nodes (the recorder first), metadata.yaml is written, its counts equal the records, rosbags reads it
+nodes (with the record tap the node processes first, then the recorder reads their pipes to the end;
+over DDS the recorder first), metadata.yaml is written, its counts equal the records, rosbags reads it
 with the embedded schemas only, and the exit code says how the run ended (130 SIGINT, 143 SIGTERM)."""
 from __future__ import annotations
 
@@ -122,12 +123,12 @@ def test_a_signal_to_the_bench_stops_the_nodes_it_started(tmp_path, sig):
     assert not left, "node processes outlived the bench"
 
 
-@pytest.mark.xfail(strict=True, reason="known gap (issue 9, session 11 note): lockstep has no flow control "
-                   "towards the recorder; a recorder stalled for longer than the writers' keep-last 1000 "
-                   "histories last loses messages and the runner fails the run")
 def test_a_stalled_recorder_loses_nothing_in_lockstep(tmp_path):
     """Lockstep promises a complete bag: the recorder stopped (SIGSTOP) for 6 s in the middle of a
-    run, ~6000 ticks at this machine's lockstep rate, more than the 1000 samples a writer keeps."""
+    run, ~6000 ticks at this machine's lockstep rate. Over DDS (session 11) the writers' keep-last
+    1000 histories lost ~3000 messages a topic; through the record tap the node processes spill
+    what the pipe does not take and go on (a controller blocked for 6 s would trip the plant's 5 s
+    command watchdog), and the recorder catches up."""
     out = tmp_path / "bag"
     p, lines = _start(out, "ros", duration=30.0)
     try:
@@ -151,3 +152,9 @@ def test_a_stalled_recorder_loses_nothing_in_lockstep(tmp_path):
             p.wait()
     text = "".join(lines)
     assert rc == 0 and "bag is incomplete" not in text, text[-3000:]
+    # the stall did fill the pipes: the node processes spilled, dropped nothing and never waited
+    import json
+    taps = [json.loads(line[len("TAP "):]) for log in (out / "logs").glob("*.log")
+            for line in log.read_text(errors="replace").splitlines() if line.startswith("TAP ")]
+    assert len(taps) == 2, taps
+    assert sum(t["spilled"] for t in taps) > 1000 and not any(t["dropped"] for t in taps), taps

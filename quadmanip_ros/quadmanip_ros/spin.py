@@ -41,6 +41,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
 from .localbus import BACKGROUND_ATTR, LocalBus
+from .tap import RecordTap
 
 
 class Stopper:
@@ -176,6 +177,7 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
     own: list = []          # the nodes with a loop of their own (OWN_LOOP_ATTR), not yet finished
     loop = None
     published = None
+    tap = None
     try:
         for f in factories:
             nodes.append(f(stopper))
@@ -187,6 +189,10 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
             o.start()
         publish_cost = os.environ.get("QUADMANIP_PUBLISH_COST", "0") == "1"
         published = count_publishes(nodes, cost=publish_cost)
+        # the record tap (quadmanip_ros.tap) after the counters: what it sends was counted as published
+        tap = RecordTap.from_env()
+        if tap is not None:
+            tap.wrap_nodes(nodes)
         if executor == "lean":
             loop = LeanLoop(ex)
             spin_once = loop.spin_once
@@ -232,6 +238,10 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
                 own.pop(0).finish(second=True)
             except Exception as exc:
                 print(f"error while finishing a node with its own loop: {exc}", file=sys.stderr, flush=True)
+        if tap is not None:     # the end frame: what this process sent the recorder and dropped
+            counts = tap.counts()
+            tap.close()
+            print("TAP " + json.dumps(counts), flush=True)
         if loop is not None:
             loop.close()
         for n in nodes:
