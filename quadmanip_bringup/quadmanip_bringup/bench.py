@@ -302,8 +302,10 @@ DEFERRED_HOPS_NOTE = ("With local delivery (`lean_local`) the DDS publish of a t
                       "plant hop are unaffected.")
 
 _A, _S = "ASYNCHRONOUS", "SYNCHRONOUS"
+_VARIANT_BASE_KEYS = ("QUADMANIP_EXECUTOR", "RMW_FASTRTPS_PUBLICATION_MODE", "QUADMANIP_LOCAL_DELIVERY")
 VARIANTS = {
-    "baseline": _variant("single", _A, False),
+    # plain rclpy: its default executor and publication, the recorder a DDS subscriber like any other
+    "baseline": _variant("single", _A, False, QUADMANIP_RECORDER_TAP="0"),
     "events": _variant("events", _A, False),
     "lean": _variant("lean", _A, False),
     "lean_sync": _variant("lean", _S, False),
@@ -325,6 +327,8 @@ VARIANTS = {
                                      QUADMANIP_SWITCH_INTERVAL="0.0005"),
     # the recorder subscribing over DDS instead of reading the node processes' record taps (runner.recorder_tap)
     "lean_local_dds": _variant("lean", _S, True, QUADMANIP_RECORDER_TAP="0"),
+    # the tap, with DDS serialising the message again instead of publishing the tap's bytes
+    "lean_local_tapmsg": _variant("lean", _S, True, QUADMANIP_TAP_PUBLISH="message"),
     "lean_local_split": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split"),
     "lean_local_split_spin": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split", QUADMANIP_SPIN_US="1000"),
 }
@@ -748,6 +752,7 @@ def markdown(r: dict[str, Any]) -> str:
              "", "Variants (environment of every node process): " + "; ".join(
                  f"`{v}` = {e['QUADMANIP_EXECUTOR']} executor, {e['RMW_FASTRTPS_PUBLICATION_MODE'].lower()} "
                  f"publication{', local delivery' if e.get('QUADMANIP_LOCAL_DELIVERY') == '1' else ''}"
+                 + "".join(f", {k}={x}" for k, x in e.items() if k not in _VARIANT_BASE_KEYS)
                  for v, e in r.get("variants", {}).items()), ""]
     if "engine" in r:
         e = r["engine"]

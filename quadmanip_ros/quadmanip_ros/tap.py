@@ -7,8 +7,8 @@ reader's wake-up); without one it costs 7-12 µs. The recorder read every per-ti
 those publishes a tick went to it alone. Through the tap, each of them costs the serialisation
 (``rclpy.serialization.serialize_message``, the same CDR bytes DDS would carry, 5-10 µs) and one
 ``write`` to a pipe (1-3 µs); the recorder reads the pipe every few ms, so nobody is woken per
-message. The DDS publish still happens: other subscribers (consoles, a user's own recorder) see the
-topics as before.
+message. The DDS publish still happens, of those same bytes (so rmw does not serialise a second
+time): other subscribers (consoles, a user's own recorder) see the topics as before.
 
 Nothing is lost between the publisher and the bag, and the publisher does not wait for the recorder:
 
@@ -53,6 +53,7 @@ SPILL_LIMIT = 256 << 20
 ENV_FD = "QUADMANIP_TAP_FD"
 ENV_TOPICS = "QUADMANIP_TAP_TOPICS"
 ENV_FULL = "QUADMANIP_TAP_FULL"
+ENV_PUBLISH = "QUADMANIP_TAP_PUBLISH"
 FULL_POLICIES = ("block", "drop")
 
 
@@ -184,10 +185,13 @@ class RecordTap:
             select.select([], [self.fd], [], left)
         return not self.broken
 
-    def wrap(self, pub: Any, serialize: Callable[[Any], bytes] | None = None) -> bool:
+    def wrap(self, pub: Any, serialize: Callable[[Any], bytes] | None = None, publish_bytes: bool = True) -> bool:
         """Make ``pub.publish`` also send each message through the tap, after the DDS publish (the
-        control path is not delayed by it), stamped with the time the publish started (the DDS source
-        timestamp's meaning, what the bag's publish time held before). False if the topic is not tapped."""
+        control path is not delayed by the pipe), stamped with the time the publish started (the DDS
+        source timestamp's meaning, what the bag's publish time held before). With ``publish_bytes``
+        (default) the message is serialised once and DDS gets those bytes (rclpy's ``publish`` of
+        ``bytes``: the same CDR, without a second serialisation in rmw). False if the topic is not
+        tapped."""
         i = self.index.get(pub.topic_name)
         if i is None:
             return False
@@ -195,16 +199,29 @@ class RecordTap:
             from rclpy.serialization import serialize_message as serialize
         publish = pub.publish
 
-        def tapped(msg, _publish=publish, _i=i, _put=self.put, _ser=serialize, _now=time.time_ns):
-            t = _now()              # as DDS takes its source timestamp: when the publish starts
-            _publish(msg)
-            _put(_i, msg if isinstance(msg, (bytes, bytearray)) else _ser(msg), t)
+        if publish_bytes:
+            def tapped(msg, _publish=publish, _i=i, _put=self.put, _ser=serialize, _now=time.time_ns):
+                t = _now()          # as DDS takes its source timestamp: when the publish starts
+                data = msg if isinstance(msg, (bytes, bytearray)) else _ser(msg)
+                _publish(data)
+                _put(_i, data, t)
+        else:
+            def tapped(msg, _publish=publish, _i=i, _put=self.put, _ser=serialize, _now=time.time_ns):
+                t = _now()
+                _publish(msg)
+                _put(_i, msg if isinstance(msg, (bytes, bytearray)) else _ser(msg), t)
         pub.publish = tapped
         return True
 
-    def wrap_nodes(self, nodes) -> int:
-        """Wrap every publisher of ``nodes`` on a tapped topic; returns how many."""
-        return sum(self.wrap(p) for n in nodes for p in n.publishers)
+    def wrap_nodes(self, nodes, publish_bytes: bool | None = None) -> int:
+        """Wrap every publisher of ``nodes`` on a tapped topic; returns how many. ``publish_bytes``:
+        None = ``QUADMANIP_TAP_PUBLISH`` (``bytes``, the default, or ``message``)."""
+        if publish_bytes is None:
+            mode = os.environ.get(ENV_PUBLISH, "bytes") or "bytes"
+            if mode not in ("bytes", "message"):
+                raise TapError(f"{ENV_PUBLISH}={mode!r}: must be 'bytes' or 'message'")
+            publish_bytes = mode == "bytes"
+        return sum(self.wrap(p, publish_bytes=publish_bytes) for n in nodes for p in n.publishers)
 
     def counts(self) -> dict[str, Any]:
         return {"published": {t: n for t, n in zip(self.topics, self.published) if n},

@@ -182,6 +182,7 @@ def test_wrap_publishes_to_dds_first_then_taps(pipe):
     pub.publish(b"raw-bytes")
     other.publish(msg)
     assert [c[0] for c in calls] == ["dds", "dds", "other"]
+    assert calls[0][1] == serialize_message(msg) and calls[1][1] == b"raw-bytes"   # serialised once: DDS gets the bytes
     got = list(FrameParser(len(TOPICS)).feed(os.read(r, 1 << 16)))
     assert [i for i, _, _ in got] == [2, 2]
     assert got[0][1] == serialize_message(msg)
@@ -217,3 +218,30 @@ def test_end_index_is_reserved():
         finally:
             os.close(r)
             os.close(w)
+
+
+def test_wrap_can_leave_the_serialisation_to_dds(pipe):
+    from rclpy.serialization import serialize_message
+    from geometry_msgs.msg import WrenchStamped
+    r, w = pipe
+    calls: list = []
+
+    class Pub:
+        topic_name = "/a"
+
+        def publish(self, msg):
+            calls.append(msg)
+    tap = RecordTap(w, TOPICS)
+    pub = Pub()
+    tap.wrap_nodes([type("N", (), {"publishers": [pub]})()], publish_bytes=False)
+    msg = WrenchStamped()
+    pub.publish(msg)
+    assert calls == [msg]
+    got = list(FrameParser(len(TOPICS)).feed(os.read(r, 1 << 16)))
+    assert [(i, d) for i, d, _ in got] == [(0, serialize_message(msg))]
+    with pytest.raises(TapError, match="QUADMANIP_TAP_PUBLISH"):
+        os.environ["QUADMANIP_TAP_PUBLISH"] = "json"
+        try:
+            tap.wrap_nodes([])
+        finally:
+            del os.environ["QUADMANIP_TAP_PUBLISH"]
