@@ -473,6 +473,8 @@ def drain(executor: Executor, recorder: Recorder, idle_s: float = 0.2, limit_s: 
         while not tap.ended() and not abort() and time.monotonic() - start < recorder.tap_limit:
             executor.spin_once(timeout_sec=0.02)
         recorder.write_pending()
+        if tap.ended() and not recorder._topic_subs:
+            return          # everything came through the tap, and its streams have ended: no more can come
     total = sum(recorder.received.values())
 
     expected = recorder.expect_topics or [t for t in recorder.received if t != "/diagnostics"]
@@ -617,8 +619,9 @@ class TapReader:
         for i, data, pub_ns in self.parsers[fd].feed(chunk):
             topic = topics[i]
             if self.sim:
-                if i == clock_i and len(data) >= 12:   # CDR header, int32 sec, uint32 nanosec
-                    sec, nsec = int.from_bytes(data[4:8], "little", signed=True), int.from_bytes(data[8:12], "little")
+                if i == clock_i and len(data) >= 12:   # CDR header (byte 1: 1 little, 0 big endian), int32 sec, uint32 nanosec
+                    order = "little" if data[1] & 1 else "big"
+                    sec, nsec = int.from_bytes(data[4:8], order, signed=True), int.from_bytes(data[8:12], order)
                     self.sim_ns = sec * 1_000_000_000 + nsec
                 log_ns = self.sim_ns
             else:

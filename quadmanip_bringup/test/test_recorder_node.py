@@ -372,6 +372,31 @@ def test_drain_without_expect_topics_waits_for_every_topic_but_diagnostics(monke
     assert 8.0 <= t < 8.2, "every topic but /diagnostics is expected: /ctl keeps it waiting to the limit"
 
 
+def test_drain_after_the_taps_ended_does_not_wait_for_expect_count(monkeypatch):
+    """Every topic came through the record tap and its streams have ended: the drain returns without
+    waiting ``expect_limit_s`` for counts that can no longer grow (realtime: a controller's topics)."""
+    from types import SimpleNamespace
+
+    from quadmanip_bringup import recorder_node
+    clock = [0.0]
+    monkeypatch.setattr(recorder_node.time, "monotonic", lambda: clock[0])
+    tap = SimpleNamespace(open={3}, ended=lambda: not tap.open)
+    rec = SimpleNamespace(received={"/m": 5}, expect_count=10, expect_topics=["/m"], tap=tap, tap_limit=20.0,
+                          _topic_subs={}, written=0)
+    rec.write_pending = lambda: setattr(rec, "written", rec.written + 1)
+
+    class Ex:
+        calls = 0
+
+        def spin_once(self, timeout_sec):
+            clock[0] += timeout_sec
+            Ex.calls += 1
+            if Ex.calls == 3:
+                tap.open.clear()        # the last writer exited
+    recorder_node.drain(Ex(), rec, idle_s=0.2, expect_limit_s=8.0)
+    assert Ex.calls == 3 and rec.written == 1 and clock[0] < 0.1
+
+
 def test_recorder_counts_the_samples_dds_reports_lost(tmp_path, domain, recorders, publisher_node):
     """Publishers with a keep-last 1 history and the recorder process stopped for 2 s: what the
     reliable protocol cannot repair DDS reports as lost, and received + lost is what was published
