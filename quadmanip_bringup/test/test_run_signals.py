@@ -158,3 +158,4 @@ def test_a_stalled_recorder_loses_nothing_in_lockstep(tmp_path):
             for line in log.read_text(errors="replace").splitlines() if line.startswith("TAP ")]
     assert len(taps) == 2, taps
     assert sum(t["spilled"] for t in taps) > 1000 and not any(t["dropped"] for t in taps), taps
+    assert all(t["closed"] for t in taps), taps     # each wrote out its spill and its end frame

@@ -239,9 +239,8 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
             except Exception as exc:
                 print(f"error while finishing a node with its own loop: {exc}", file=sys.stderr, flush=True)
         if tap is not None:     # the end frame: what this process sent the recorder and dropped
-            counts = tap.counts()
-            tap.close()
-            print("TAP " + json.dumps(counts), flush=True)
+            closed = tap.close()    # counted after: a spill the recorder never took counts as dropped
+            print("TAP " + json.dumps({**tap.counts(), "closed": closed}), flush=True)
         if loop is not None:
             loop.close()
         for n in nodes:
