@@ -105,7 +105,11 @@ def engine_rtf(scenario, record: bool, workdir: pathlib.Path, fused: bool = True
     from .bagfile import BagWriter
     from .engine import Engine
 
-    writer = BagWriter(workdir / "engine-rec") if record else None
+    writer = None
+    if record:
+        rec_dir = workdir / "engine-rec"
+        shutil.rmtree(rec_dir, ignore_errors=True)      # the bag of an earlier engine run of this bench
+        writer = BagWriter(rec_dir)
     try:
         eng = Engine(scenario, writer)
         res = eng.run(fused=fused)
@@ -329,6 +333,8 @@ VARIANTS = {
     "lean_local_dds": _variant("lean", _S, True, QUADMANIP_RECORDER_TAP="0"),
     # the tap, with DDS serialising the message again instead of publishing the tap's bytes
     "lean_local_tapmsg": _variant("lean", _S, True, QUADMANIP_TAP_PUBLISH="message"),
+    # the tap serialising with rclpy's serialize_message instead of the CDR writer (quadmanip_ros.cdr)
+    "lean_local_rclpycdr": _variant("lean", _S, True, QUADMANIP_CDR="rclpy"),
     "lean_local_split": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split"),
     "lean_local_split_spin": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split", QUADMANIP_SPIN_US="1000"),
 }
@@ -615,6 +621,13 @@ def run_bench(quick: bool = False, deploys=DEPLOY_ORDER, engine_duration: float 
                 restore_environ(saved)
             log(f"bench: engine, recording ({engine_duration:g} s sim)")
             result["engine"]["record"] = engine_rtf(sc_engine, True, work)
+            log(f"bench: engine, recording, rclpy's serialize_message ({engine_duration:g} s sim)")
+            saved = {"QUADMANIP_CDR": os.environ.get("QUADMANIP_CDR")}
+            os.environ["QUADMANIP_CDR"] = "rclpy"
+            try:
+                result["engine"]["record_rclpy_cdr"] = engine_rtf(sc_engine, True, work)
+            finally:
+                restore_environ(saved)
             log("bench: per-core timings (recording engine run with timers)")
             result["cores_us"] = core_timings(sc_engine, work)
         lock: dict[str, dict] = {v: {} for v in variants}
@@ -769,7 +782,11 @@ def markdown(r: dict[str, Any]) -> str:
                      f"{e['no_record_uncompiled']['real_time_factor']:.2f}x | |"]
                     if "no_record_uncompiled" in e else []),
                   f"| recording | {e['record']['sim_s']:g} | {e['record']['wall_s']:.2f} | "
-                  f"{e['record']['real_time_factor']:.2f}x | |", ""]
+                  f"{e['record']['real_time_factor']:.2f}x | |",
+                  *([f"| recording, rclpy's `serialize_message` instead of the CDR writer (`QUADMANIP_CDR=rclpy`) | "
+                     f"{e['record_rclpy_cdr']['sim_s']:g} | {e['record_rclpy_cdr']['wall_s']:.2f} | "
+                     f"{e['record_rclpy_cdr']['real_time_factor']:.2f}x | |"]
+                    if "record_rclpy_cdr" in e else []), ""]
     lock = r.get("lockstep") or {}
     if lock:
         vs = list(lock)

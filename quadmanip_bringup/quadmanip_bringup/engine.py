@@ -138,14 +138,14 @@ class Engine:
     # ------------------------------------------------------------------ recording
     def _setup_recording(self):
         from geometry_msgs.msg import WrenchStamped
-        from rclpy.serialization import serialize_message
         from rosgraph_msgs.msg import Clock
 
         from quadmanip_msgs.msg import (ActuatorCommand, DObOutput, EnvironmentEstimate, GroundTruth,
                                         JointAccelCommand, Measurement, TaskReference)
         from quadmanip_ros import topics
+        from quadmanip_ros.cdr import default_serializer
 
-        self._ser = serialize_message
+        self._ser = default_serializer()    # serialize_message's CDR, without the C conversion
         self._msgs = {
             "clock": Clock(), "meas": Measurement(), "truth": GroundTruth(), "wtrue": WrenchStamped(),
             "ref": TaskReference(), "acc": JointAccelCommand(), "u": ActuatorCommand(), "dob": DObOutput(),

@@ -752,6 +752,7 @@ def record(executor: Executor, recorder: Recorder, stop: dict) -> dict[str, Any]
         profile_dir = os.environ.get("QUADMANIP_PROFILE")   # cProfile of the loop, as spin.py does
         if profile_dir:
             import cProfile
+            os.makedirs(profile_dir, exist_ok=True)
             prof = cProfile.Profile()
             prof.enable()
         spin_until_stopped(executor, recorder, stop)

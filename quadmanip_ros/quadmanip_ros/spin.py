@@ -201,6 +201,7 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
         profile_dir = os.environ.get("QUADMANIP_PROFILE")  # cProfile of the spin loop, one file a process
         if profile_dir:
             import cProfile
+            os.makedirs(profile_dir, exist_ok=True)
             prof = cProfile.Profile()
             prof.enable()
         if executor == "events-future":

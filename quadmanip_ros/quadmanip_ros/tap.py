@@ -5,7 +5,8 @@ Why (docs/performance.md, "Session 12"): on this machine one DDS ``publish`` tha
 reader in another process costs the publisher ~110-170 µs of CPU (the shared-memory transport, the
 reader's wake-up); without one it costs 7-12 µs. The recorder read every per-tick topic, so ten of
 those publishes a tick went to it alone. Through the tap, each of them costs the serialisation
-(``rclpy.serialization.serialize_message``, the same CDR bytes DDS would carry, 5-10 µs) and one
+(``quadmanip_ros.cdr.fast_serialize``, the CDR bytes DDS would carry, 1-3 µs; rclpy's
+``serialize_message`` took 5-11) and one
 ``write`` to a pipe (1-3 µs); the recorder reads the pipe every few ms, so nobody is woken per
 message. The DDS publish still happens, of those same bytes (so rmw does not serialise a second
 time): other subscribers (consoles, a user's own recorder) see the topics as before.
@@ -196,7 +197,8 @@ class RecordTap:
         if i is None:
             return False
         if serialize is None:
-            from rclpy.serialization import serialize_message as serialize
+            from quadmanip_ros.cdr import default_serializer
+            serialize = default_serializer()
         publish = pub.publish
 
         if publish_bytes:

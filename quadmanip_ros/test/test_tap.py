@@ -221,8 +221,9 @@ def test_end_index_is_reserved():
 
 
 def test_wrap_can_leave_the_serialisation_to_dds(pipe):
-    from rclpy.serialization import serialize_message
     from geometry_msgs.msg import WrenchStamped
+
+    from quadmanip_ros.cdr import fast_serialize
     r, w = pipe
     calls: list = []
 
@@ -238,7 +239,7 @@ def test_wrap_can_leave_the_serialisation_to_dds(pipe):
     pub.publish(msg)
     assert calls == [msg]
     got = list(FrameParser(len(TOPICS)).feed(os.read(r, 1 << 16)))
-    assert [(i, d) for i, d, _ in got] == [(0, serialize_message(msg))]
+    assert [(i, d) for i, d, _ in got] == [(0, fast_serialize(msg))]
     with pytest.raises(TapError, match="QUADMANIP_TAP_PUBLISH"):
         os.environ["QUADMANIP_TAP_PUBLISH"] = "json"
         try:
