@@ -36,6 +36,36 @@ def test_clone_is_independent():
     assert cw.wrench.force.x == 1.5 and cw.wrench.force is not w.wrench.force
 
 
+def test_clone_of_sequences_and_lists_and_of_a_slot_that_changed_type():
+    import array
+
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    from sensor_msgs.msg import JointState
+
+    from quadmanip_msgs.msg import Measurement
+    from quadmanip_ros.localbus import clone, clone_generic
+
+    js = JointState(name=["a", "b"], position=[1.0, 2.0])
+    c = clone(js)
+    assert c == js and type(c.position) is array.array and c.position is not js.position
+    js.position[0] = 5.0
+    js.name.append("c")
+    assert c.position[0] == 1.0 and c.name == ["a", "b"]
+    d = DiagnosticArray(status=[DiagnosticStatus(name="x", values=[KeyValue(key="k", value="v")])])
+    cd = clone(d)
+    assert cd == d and cd.status[0] is not d.status[0] and cd.status[0].values[0] is not d.status[0].values[0]
+    d.status[0].values[0].value = "w"
+    assert cd.status[0].values[0].value == "v"
+    m = Measurement()
+    clone(m)                                     # the class's function is generated from this one
+    m._q = [1.0] * 8                             # a slot holding another type than when generated
+    cm = clone(m)
+    assert cm.q == m.q and cm.q is not m.q
+    m.q[0] = 3.0
+    assert cm.q[0] == 1.0
+    assert clone_generic(m).q == m.q
+
+
 def _spin_until(loop, cond, timeout=10.0):
     deadline = time.monotonic() + timeout
     while not cond() and time.monotonic() < deadline:

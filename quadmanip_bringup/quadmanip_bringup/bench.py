@@ -335,6 +335,8 @@ VARIANTS = {
     "lean_local_tapmsg": _variant("lean", _S, True, QUADMANIP_TAP_PUBLISH="message"),
     # the tap serialising with rclpy's serialize_message instead of the CDR writer (quadmanip_ros.cdr)
     "lean_local_rclpycdr": _variant("lean", _S, True, QUADMANIP_CDR="rclpy"),
+    # the node processes' topics to each other over DDS instead of the loop links (quadmanip_ros.link)
+    "lean_local_nolink": _variant("lean", _S, True, QUADMANIP_LINKS="0"),
     "lean_local_split": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split"),
     "lean_local_split_spin": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split", QUADMANIP_SPIN_US="1000"),
 }

@@ -274,7 +274,16 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
         if fd in mine:
             mine.discard(fd)
             os.close(fd)
+    link_env: dict = {}
+    link_fds: dict = {}
     try:
+        from quadmanip_ros.link import links_enabled, make_links
+        names = ["+".join(g) for g in DEPLOYMENTS[deploy]]
+        if len(names) > 1 and links_enabled():
+            # the loop links (quadmanip_ros.link): a pipe from every node process to every other one;
+            # a full pipe waits up to 1 s in lockstep (nothing lost), not at all in realtime
+            link_env, link_fds, made = make_links(names, 1.0 if clock == "lockstep" else 0.0)
+            mine.update(made)
         if record:
             rec_params: dict = {"use_sim_time": clock == "lockstep" and not tap, "output": str(out),
                                 "topics": [f"{t.full()}:{t.type_name}" for t in recorded(clock)]}
@@ -343,10 +352,16 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
                 p_env = {**p_env, "QUADMANIP_TAP_FD": str(w), "QUADMANIP_TAP_FULL": "block" if clock == "lockstep" else "drop",
                          "QUADMANIP_TAP_TOPICS": ",".join(t.full() for t in recorded(clock))}
                 fds = (w,)
+            base = "+".join(DEPLOYMENTS[deploy][i])
+            if base in link_env:
+                p_env = {**p_env, **link_env[base]}
+                fds = (*fds, *link_fds[base])
             p = _start(name, cmd, p_env, logdir, cpus=plan.get("plant" if "plant" in group else "controllers"),
                        pass_fds=fds)
             if tap:
                 close_fd(pipes[i][1])
+            for fd in link_fds.get(base, ()):
+                close_fd(fd)
             procs.append(p)
             if "plant" in group:
                 plant_proc = p

@@ -14,6 +14,10 @@ are appended as their buffers; strings and sequences make the alignment of what 
 run time, and the padding is computed there. Padding bytes are zeros (Fast CDR leaves them as they
 were in its buffer: the one difference from ``serialize_message``'s output).
 
+``quadmanip_bringup.cdr`` has the columnar counterpart for bags (many messages of one type at once,
+from numpy columns and the ``.msg`` text: replay, export); this one writes one message object as it is
+published, in the node processes, which do not import the bringup package.
+
 What it does not write itself, and leaves to ``serialize_message`` (``fast_serialize`` falls back for
 the whole message): wide strings, ``long double``, classes without fields (their dummy member), and any
 value that is not what the class's setters store (a numpy array of another dtype or size, an

@@ -90,10 +90,68 @@ def _plan(msg) -> tuple:
     return plan
 
 
+_CLONERS: dict = {}
+
+
 def clone(msg):
     """A copy of a generated rosidl message that shares no mutable state with ``msg`` (numpy arrays,
     array.array and list fields copied, nested messages cloned), without the generated constructors
-    and setters (the slots are copied as they are: ``msg`` already passed its setters)."""
+    and setters (the slots are copied as they are: ``msg`` already passed its setters).
+
+    Per class, a function generated from the first message of the class (:func:`_cloner`) copies
+    each slot by the kind of value it held then; a slot holding another type of value goes through
+    :func:`clone_generic` (what this function did for every slot before, ~3x slower)."""
+    fn = _CLONERS.get(type(msg))
+    if fn is None:
+        fn = _cloner(msg)
+    return fn(msg)
+
+
+def _cloner(msg):
+    """Generate (and cache) the clone function of ``type(msg)`` from the kinds of ``msg``'s slots."""
+    cls = type(msg)
+    ns: dict = {"_new": cls.__new__, "_generic": _copy_value, "_clone": clone}
+    lines = ["def clone(m):", f"    n = _new(_C)"]
+    ns["_C"] = cls
+    for i, (slot, kind, planned) in enumerate(_plan(msg)):
+        ns[f"_T{i}"] = planned
+        lines.append(f"    v = m.{slot}")
+        if kind == _ARRAY:
+            copy = "v.copy()"
+        elif kind == _MESSAGE:          # the nested class's own generated function
+            sub = getattr(msg, slot)
+            ns[f"_c{i}"] = _CLONERS.get(type(sub)) or _cloner(sub)
+            copy = f"_c{i}(v)"
+        elif kind == _PYARRAY:
+            copy = "_pyarray(v.typecode, v)"
+            ns["_pyarray"] = array.array
+        elif kind == _LIST:
+            copy = "_generic(v)"
+        else:
+            copy = "v"
+        lines.append(f"    n.{slot} = {copy} if type(v) is _T{i} else _generic(v)")
+    lines.append("    return n")
+    exec(compile("\n".join(lines) + "\n", f"<clone {cls.__name__}>", "exec"), ns)
+    fn = _CLONERS[cls] = ns["clone"]
+    return fn
+
+
+def _copy_value(v):
+    """The copy of one slot value, by what it is (numpy array, message, list, array.array, or shared)."""
+    kind = _kind(v)
+    if kind == _ARRAY:
+        return v.copy()
+    if kind == _MESSAGE:
+        return clone(v)
+    if kind == _LIST:
+        return [clone(x) if hasattr(type(x), "_fields_and_field_types") else x for x in v]
+    if kind == _PYARRAY:
+        return array.array(v.typecode, v)
+    return v
+
+
+def clone_generic(msg):
+    """:func:`clone` without the generated function (slot by slot, the kind decided per value)."""
     cls = type(msg)
     new = cls.__new__(cls)
     for slot, kind, planned in _plan(msg):
@@ -116,14 +174,30 @@ def clone(msg):
 BACKGROUND_ATTR = "quadmanip_background"
 
 
+#: a subscription attribute: the loop delivers the newest message of a backlog only (``quadmanip_ros.spin.latest_only``)
+LATEST_ONLY_ATTR = "quadmanip_latest_only"
+
+
 class _Detached:
     """What the routes need of a subscription whose DDS reader was destroyed (:meth:`LocalBus.detach`)."""
 
-    __slots__ = ("topic_name", "msg_type", "callback", BACKGROUND_ATTR)
+    __slots__ = ("topic_name", "msg_type", "callback", BACKGROUND_ATTR, LATEST_ONLY_ATTR)
 
     def __init__(self, sub):
         self.topic_name, self.msg_type, self.callback = sub.topic_name, sub.msg_type, sub.callback
         setattr(self, BACKGROUND_ATTR, bool(getattr(sub, BACKGROUND_ATTR, False)))
+        setattr(self, LATEST_ONLY_ATTR, bool(getattr(sub, LATEST_ONLY_ATTR, False)))
+
+
+def _type_name(cls) -> str:
+    """``pkg/msg/Type`` of a generated message class."""
+    return f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
+
+
+def eligible_sub(sub) -> bool:
+    """A subscription local delivery (and a loop link) may serve: message-only callback, not raw,
+    volatile."""
+    return _eligible_sub(sub)
 
 
 def _eligible_sub(sub) -> bool:
@@ -143,8 +217,11 @@ class LocalBus:
     callbacks of the receiving node."""
 
     def __init__(self, defer_dds: bool = True, detach: bool = True, background: bool = False,
-                 background_max_wait_ns: int = 10_000_000):
+                 background_max_wait_ns: int = 10_000_000, linked: dict | None = None):
         self.queue: deque = deque()
+        # topic -> type of the topics a peer process sends through a loop link (quadmanip_ros.link)
+        self.linked: dict = dict(linked or {})
+        self.link_routes: dict = {}                 # topic -> (message class, [(callback, stats row)], latest only)
         self.background_enabled = background
         self.background: dict = {}                  # callback -> (stats row, newest message, queued at ns)
         self.background_max_wait_ns = background_max_wait_ns
@@ -187,8 +264,18 @@ class LocalBus:
         skip: set = set()
         fanout: dict = {}
         self.local_topics, self.fanout_topics = {}, {}
+        self.link_routes = {}
         for key, readers in subs.items():
             targets = [(s.callback, st) for s, st in readers]
+            if key[0] in self.linked and _type_name(key[1]) == self.linked[key[0]]:
+                # a peer process sends this topic through a link: every reader here is served by it
+                self.link_routes[key[0]] = (key[1], targets, bool(getattr(readers[0][0], LATEST_ONLY_ATTR, False)))
+                if key in pubs:         # published here too: local delivery as well
+                    for p in pubs[key]:
+                        self._wrap(p, (targets, []))
+                    self.local_topics[key[0]] = len(readers)
+                skip.update(id(s) for s, _ in readers)
+                continue
             if key in pubs:
                 is_bg = [self.background_enabled and bool(getattr(s, BACKGROUND_ATTR, False)) for s, _ in readers]
                 now = [t for t, b in zip(targets, is_bg) if not b]
@@ -301,6 +388,7 @@ class LocalBus:
         self.drain()
 
     def describe(self) -> dict:
-        return {"local": dict(self.local_topics), "fanout": dict(self.fanout_topics), "delivered": self.delivered,
+        return {"local": dict(self.local_topics), "fanout": dict(self.fanout_topics),
+                "linked": {t: len(r[1]) for t, r in self.link_routes.items()}, "delivered": self.delivered,
                 "detached": self.detached, "background_runs": self.background_runs,
                 "background_skipped": self.background_skipped}

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import signal
 import sys
 import time
@@ -40,7 +41,8 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
-from .localbus import BACKGROUND_ATTR, LocalBus
+from .link import Links
+from .localbus import BACKGROUND_ATTR, LATEST_ONLY_ATTR, LocalBus, eligible_sub
 from .tap import RecordTap
 
 
@@ -56,7 +58,6 @@ class Stopper:
             self.future.set_result(reason)
 
 
-LATEST_ONLY_ATTR = "quadmanip_latest_only"
 #: a node attribute: an object with ``start()`` and ``finish() -> dict | None`` that runs the node in its
 #: own thread and loop (the hosted recorder, ``quadmanip_bringup.recorder_node.HostedRecorder``);
 #: :func:`run_nodes` does not add such a node to its executor
@@ -130,6 +131,28 @@ def make_executor(kind: str = "events"):
     raise ValueError(f"unknown executor {kind!r} ({' | '.join(EXECUTORS)})")
 
 
+def _type_name(cls) -> str:
+    return f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
+
+
+def loop_topics(nodes, subscribe: bool = True) -> tuple[dict[str, str], dict[str, str]]:
+    """({topic: type} published, {topic: type} subscribed) by ``nodes``, as a loop link's hello says
+    it: volatile publishers; subscriptions local delivery may serve (none without ``subscribe``: a
+    process whose loop cannot read links asks for none)."""
+    from rclpy.qos import DurabilityPolicy
+    pubs: dict[str, str] = {}
+    subs: dict[str, str] = {}
+    for n in nodes:
+        for p in n.publishers:
+            if p.qos_profile.durability == DurabilityPolicy.VOLATILE:
+                pubs[p.topic_name] = _type_name(p.msg_type)
+        if subscribe:
+            for sb in n.subscriptions:
+                if eligible_sub(sb):
+                    subs[sb.topic_name] = _type_name(sb.msg_type)
+    return pubs, subs
+
+
 def count_publishes(nodes, cost: bool = False) -> dict[str, list]:
     """Wrap every publisher's ``publish`` of ``nodes`` with a counter (one list per topic, shared by
     the publishers of a topic in this process); what ``run_nodes`` prints as ``PUBLISHED``. With
@@ -178,6 +201,7 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
     loop = None
     published = None
     tap = None
+    links = None
     try:
         for f in factories:
             nodes.append(f(stopper))
@@ -193,8 +217,15 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
         tap = RecordTap.from_env()
         if tap is not None:
             tap.wrap_nodes(nodes)
+        # the loop links to the other node processes of the run (quadmanip_ros.link), outside the tap:
+        # a linked message goes to its peer first, then to DDS and the tap
+        links = Links.from_env()
+        lean_local = executor == "lean" and local_delivery_enabled()
+        if links is not None:
+            links.handshake(*loop_topics(nodes, subscribe=lean_local))
+            links.wrap_nodes(nodes)
         if executor == "lean":
-            loop = LeanLoop(ex)
+            loop = LeanLoop(ex, links=links if lean_local else None)
             spin_once = loop.spin_once
         else:
             spin_once = lambda timeout_s: ex.spin_once(timeout_sec=timeout_s)  # noqa: E731
@@ -242,6 +273,9 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
         if tap is not None:     # the end frame: what this process sent the recorder and dropped
             closed = tap.close()    # counted after: a spill the recorder never took counts as dropped
             print("TAP " + json.dumps({**tap.counts(), "closed": closed}), flush=True)
+        if links is not None:
+            print("LINKS " + json.dumps({**links.counts(), "unrouted": loop.link_unrouted if loop is not None else 0}), flush=True)
+            links.close()
         if loop is not None:
             loop.close()
         for n in nodes:
@@ -300,14 +334,24 @@ class LeanLoop:
     thread). ``stats``: per node, µs spent in takes and in callbacks and their counts (printed by
     ``run_nodes`` as ``EXECUTOR_STATS``)."""
 
-    def __init__(self, executor: LeanExecutor, slow_period_s: float = 0.1, local: bool | None = None):
+    #: with loop links, how often the loop looks at DDS (the subscriptions no link serves, e.g. a
+    #: console's references): the longest such a message waits
+    RCL_POLL_NS = 10_000_000
+
+    def __init__(self, executor: LeanExecutor, slow_period_s: float = 0.1, local: bool | None = None,
+                 links: "Links | None" = None):
         from rclpy.impl.implementation_singleton import rclpy_implementation
+        from rclpy.serialization import deserialize_message
         self._rclpy = rclpy_implementation
+        self._deserialize = deserialize_message
         self.ex = executor
         if local is None:
             local = local_delivery_enabled()
+        self.links = links if local else None       # the links need the bus's routes
+        self.link_unrouted = 0                      # link frames of a topic without a subscription here
         self.bus = LocalBus(defer_dds=local_defer_enabled(), detach=local_detach_enabled(),
-                            background=local_background_enabled()) if local else None
+                            background=local_background_enabled(),
+                            linked=self.links.served if self.links is not None else None) if local else None
         # Busy-poll for up to spin_ns before a blocking wait (QUADMANIP_SPIN_US, default 0 = off). On a
         # VM whose idle vCPUs halt, the first DDS call after a blocking wait costs several times a
         # warm one (docs/performance.md, "Wake-ups"); polling keeps the thread warm while the next
@@ -318,6 +362,7 @@ class LeanLoop:
         self.stats: dict[str, list] = {}
         self._stack = None
         self._next_slow = 0
+        self._next_rcl_poll = 0
 
     # -- the entity sets
     def _close(self) -> None:
@@ -392,6 +437,34 @@ class LeanLoop:
             if self.ex.stale:
                 return
         timeout_ns = 0 if bus is not None and (bus.queue or bus.background) else int(timeout_s * 1e9)
+        links = self.links
+        if links is not None and (links.pending or links.readable):
+            # Wait on the link pipes (the loop's messages from the other processes) instead of rcl: a
+            # zero-timeout rcl wait costs ~80 µs here, ~200 µs of wall time right after a pipe wake-up
+            # (docs/performance.md, "Session 13"). The timers are called when due; DDS (subscriptions
+            # no link serves: a console's references, the run state) is looked at every RCL_POLL_NS.
+            fds = links.readable
+            if links.pending:
+                ready = fds
+            else:
+                if timeout_ns:
+                    timeout_ns = max(0, min(timeout_ns, self._timer_wait_ns(), self._next_rcl_poll - pc()))
+                ready = select.select(fds, [], [], timeout_ns / 1e9)[0] if fds else []
+            if ready or links.pending:
+                self._deliver_links(ready)
+                if self.ex.stale:
+                    return
+            self._run_due_timers()
+            if self.ex.stale:
+                return
+            now = pc()
+            if now < self._next_rcl_poll and not (bus.queue or bus.background):
+                if now >= self._next_slow:
+                    self._next_slow = now + self.slow_period_ns
+                    self._slow()
+                return
+            self._next_rcl_poll = now + self.RCL_POLL_NS
+            timeout_ns = 0
         spin_until = pc() + self.spin_ns if self.spin_ns and timeout_ns else 0
         while True:
             ws.clear_entities()
@@ -475,6 +548,74 @@ class LeanLoop:
         if now >= self._next_slow:
             self._next_slow = now + self.slow_period_ns
             self._slow()
+
+    def _run_due_timers(self) -> None:
+        """Call the loop's timers that are due (what a wait would have reported), draining after each."""
+        pc = time.perf_counter_ns
+        bus = self.bus
+        for tmr, st in list(self._timers.values()):
+            h = tmr.handle
+            try:
+                if not h.is_timer_ready():
+                    continue
+            except Exception:       # destroyed meanwhile: the rebuild drops it
+                continue
+            t0 = pc()
+            h.call_timer()
+            tmr.callback()
+            st[1] += pc() - t0
+            st[3] += 1
+            if bus is not None and bus.queue:
+                bus.drain()
+            if self.ex.stale:
+                return
+
+    def _timer_wait_ns(self) -> int:
+        """ns until the next timer of the loop is due (0 if one is due; RCL_POLL_NS if none)."""
+        best = self.RCL_POLL_NS
+        for h in self._timer_handles:
+            try:
+                left = h.time_until_next_call()
+            except Exception:       # a timer destroyed meanwhile: the rebuild will drop it
+                continue
+            if left is not None and left < best:
+                best = max(0, left)
+        return best
+
+    def _deliver_links(self, ready_fds) -> None:
+        """Read the ready link pipes and hand each message to the subscriptions its route serves (the
+        deserialisation counts as the first one's take; a latest-only route gets the newest message
+        of the read, the older ones count as skipped); drain the local queue after each."""
+        bus = self.bus
+        routes = bus.link_routes
+        batch = list(self.links.read_ready(ready_fds))
+        if not batch:
+            return
+        newest = {t: k for k, (t, _) in enumerate(batch)}
+        pc = time.perf_counter_ns
+        deserialize = self._deserialize
+        for k, (topic, data) in enumerate(batch):
+            route = routes.get(topic)
+            if route is None:
+                self.link_unrouted += 1
+                continue
+            cls, targets, latest = route
+            st0 = targets[0][1]
+            if latest and newest[topic] != k:
+                st0[4] += 1
+                continue
+            t0 = pc()
+            msg = deserialize(data, cls)
+            st0[0] += pc() - t0
+            st0[2] += 1
+            bus.seen = True
+            for cb, st in targets:
+                t2 = pc()
+                cb(msg)
+                st[1] += pc() - t2
+                st[3] += 1
+            if bus.queue:
+                bus.drain()
 
     def _slow(self) -> None:
         """Services, clients, guard conditions and waitables: a zero-timeout wait, then dispatch."""

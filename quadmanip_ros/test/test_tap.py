@@ -157,8 +157,10 @@ def test_close_gives_up_after_its_timeout_and_counts_the_spill_as_dropped(pipe):
 
 
 def test_wrap_publishes_to_dds_first_then_taps(pipe):
-    from rclpy.serialization import deserialize_message, serialize_message
     from geometry_msgs.msg import WrenchStamped
+    from rclpy.serialization import deserialize_message
+
+    from quadmanip_ros.cdr import fast_serialize
     r, w = pipe
     calls: list = []
 
@@ -182,10 +184,10 @@ def test_wrap_publishes_to_dds_first_then_taps(pipe):
     pub.publish(b"raw-bytes")
     other.publish(msg)
     assert [c[0] for c in calls] == ["dds", "dds", "other"]
-    assert calls[0][1] == serialize_message(msg) and calls[1][1] == b"raw-bytes"   # serialised once: DDS gets the bytes
+    assert calls[0][1] == fast_serialize(msg) and calls[1][1] == b"raw-bytes"   # serialised once: DDS gets the bytes
     got = list(FrameParser(len(TOPICS)).feed(os.read(r, 1 << 16)))
     assert [i for i, _, _ in got] == [2, 2]
-    assert got[0][1] == serialize_message(msg)
+    assert got[0][1] == fast_serialize(msg)
     assert deserialize_message(got[0][1], WrenchStamped).wrench.force.x == 1.5
     assert got[1][1] == b"raw-bytes"
     assert tap.close()

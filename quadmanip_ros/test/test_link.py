@@ -1,0 +1,218 @@
+"""Loop links (quadmanip_ros.link) through real pipes, without ROS: the hello sets the routes only
+where one side publishes and the other subscribes with the same type; a linked publish reaches the
+peer before DDS, whole and in order; a full pipe waits at most block_s and then drops and counts; a
+peer that goes away ends its links without an error; a silent peer gets no link; bad set-ups are
+refused."""
+from __future__ import annotations
+
+import os
+import threading
+import time
+
+import pytest
+
+from quadmanip_ros.link import (ENV_BLOCK, ENV_IN, ENV_NAME, ENV_OUT, LinkError, Links, links_enabled,
+                                make_links)
+from quadmanip_ros.tap import make_pipe
+
+M = "pkg/msg/M"
+
+
+@pytest.fixture
+def pair():
+    """Two processes' links, A and B, each with a pipe to the other."""
+    ab_r, ab_w = make_pipe(64 << 10)
+    ba_r, ba_w = make_pipe(64 << 10)
+    a = Links("A", {"B": ab_w}, {"B": ba_r}, block_s=0.0)
+    b = Links("B", {"A": ba_w}, {"A": ab_r}, block_s=0.0)
+    yield a, b
+    a.close()
+    b.close()
+
+
+def _handshake(a, b, a_topics, b_topics, timeout_s=5.0):
+    out = {}
+    t = threading.Thread(target=lambda: out.setdefault("a", a.handshake(*a_topics, timeout_s=timeout_s)))
+    t.start()
+    out["b"] = b.handshake(*b_topics, timeout_s=timeout_s)
+    t.join(10)
+    return out
+
+
+class _Pub:
+    def __init__(self, topic, events):
+        self.topic_name = topic
+        self.events = events
+
+    def publish(self, msg):
+        self.events.append(("dds", msg))
+
+
+def _read_all(links, n, timeout_s=5.0):
+    got = []
+    deadline = time.monotonic() + timeout_s
+    while len(got) < n and time.monotonic() < deadline:
+        got += list(links.read_ready(links.readable))
+        time.sleep(0.001)
+    return got
+
+
+def test_the_hello_routes_only_matching_topics(pair):
+    a, b = pair
+    heard = _handshake(a, b, ({"/m": M, "/x": M, "/typed": M}, {}),
+                       ({"/back": M}, {"/m": M, "/typed": "pkg/msg/Other", "/nobody": M}))
+    assert heard["b"]["A"]["name"] == "A" and heard["a"]["B"]["subscribes"]["/m"] == M
+    assert list(a.routes) == ["/m"] and [o.peer for o in a.routes["/m"]] == ["B"]
+    assert b.served == {"/m": M}              # /typed: another type; /nobody: nobody publishes it
+    assert a.served == {} and b.routes == {}  # A subscribes to nothing
+
+
+def test_a_linked_publish_goes_to_the_peer_first_then_to_dds_and_in_order(pair):
+    a, b = pair
+    _handshake(a, b, ({"/m": M}, {}), ({}, {"/m": M}))
+    events: list = []
+    pub = _Pub("/m", events)
+    assert a.wrap(pub, serialize=lambda msg: msg.encode())
+    assert not a.wrap(_Pub("/other", events), serialize=bytes)
+    for k in range(500):
+        pub.publish(f"message {k}")
+        if k == 0:      # the frame is in B's pipe before the DDS publish is called
+            assert events == [("dds", b"message 0")]
+    pub.publish(b"raw bytes")                 # bytes (a deferred publish of the tap's) go as they are
+    got = _read_all(b, 501)
+    assert [d for _, d in got] == [f"message {k}".encode() for k in range(500)] + [b"raw bytes"]
+    assert {t for t, _ in got} == {"/m"}
+    assert [e[1] for e in events] == [f"message {k}".encode() for k in range(500)] + [b"raw bytes"]
+    assert a.counts()["out"]["B"]["sent"] == {"hello": 1, "/m": 501}
+    assert b.counts()["in"]["A"]["received"] == {"/m": 501}
+
+
+def test_a_full_pipe_drops_and_counts_without_waiting_in_realtime(pair):
+    a, b = pair
+    _handshake(a, b, ({"/m": M}, {}), ({}, {"/m": M}))
+    pub = _Pub("/m", [])
+    a.wrap(pub, serialize=lambda m: m)
+    payload = bytes(1000)
+    t0 = time.monotonic()
+    for _ in range(200):                      # 200 kB into a 64 KiB pipe nobody reads
+        pub.publish(payload)
+    assert time.monotonic() - t0 < 1.0
+    c = a.counts()["out"]["B"]
+    assert c["dropped"]["/m"] > 0 and c["sent"]["/m"] + c["dropped"]["/m"] == 200
+    got = _read_all(b, c["sent"]["/m"])
+    assert len(got) == c["sent"]["/m"] and all(d == payload for _, d in got)   # whole frames only
+
+
+def test_a_full_pipe_waits_block_s_for_the_reader():
+    r, w = make_pipe(64 << 10)
+    r2, w2 = make_pipe(64 << 10)
+    a = Links("A", {"B": w}, {"B": r2}, block_s=2.0)
+    b = Links("B", {"A": w2}, {"A": r}, block_s=2.0)
+    try:
+        _handshake(a, b, ({"/m": M}, {}), ({}, {"/m": M}))
+        pub = _Pub("/m", [])
+        a.wrap(pub, serialize=lambda m: m)
+        got: list = []
+
+        def reader():
+            time.sleep(0.3)                   # the writer fills the pipe meanwhile and must wait
+            deadline = time.monotonic() + 10.0
+            while len(got) < 300 and time.monotonic() < deadline:
+                got.extend(b.read_ready(b.readable))
+                time.sleep(0.001)
+        t = threading.Thread(target=reader)
+        t.start()
+        t0 = time.monotonic()
+        for _ in range(300):
+            pub.publish(bytes(1000))
+        waited = time.monotonic() - t0
+        t.join(15)
+        assert waited >= 0.2                  # it did wait for the reader (64 KiB hold ~65 frames)
+        assert a.counts()["out"]["B"]["dropped"] == {} and len(got) == 300
+    finally:
+        a.close()
+        b.close()
+
+
+def test_a_peer_that_goes_away_ends_its_links_quietly(pair):
+    a, b = pair
+    _handshake(a, b, ({"/m": M}, {}), ({}, {"/m": M}))
+    pub = _Pub("/m", [])
+    a.wrap(pub, serialize=lambda m: m)
+    for i in b.ins:                           # B's process ends: its reading end closes
+        os.close(i.fd)
+    b.ins = []
+    pub.publish(b"x")
+    pub.publish(b"y")
+    c = a.counts()["out"]["B"]
+    assert c["broken"] and c["dropped"]["/m"] == 2 and len(pub.events) == 2    # DDS still gets them
+    for o in a.outs:                          # A's process ends: B's pipe from A reaches EOF
+        os.close(o.fd)
+    a.outs = []
+
+
+def test_eof_takes_the_pipe_out_of_the_wait():
+    r, w = make_pipe()
+    b = Links("B", {}, {"A": r})
+    try:
+        os.close(w)
+        assert b.readable == [r]
+        assert list(b.read_ready([r])) == []
+        assert b.readable == [] and b.counts()["in"]["A"]["eof"]
+    finally:
+        b.close()
+
+
+def test_a_silent_peer_gets_no_link(pair):
+    a, _b = pair
+    t0 = time.monotonic()
+    heard = a.handshake({"/m": M}, {"/n": M}, timeout_s=0.3)
+    assert time.monotonic() - t0 >= 0.3
+    assert heard == {"B": None} and a.routes == {} and a.served == {}
+
+
+def test_bad_set_ups_are_refused():
+    assert Links.from_env({}) is None
+    with pytest.raises(LinkError, match="is not peer=fd"):
+        Links.from_env({ENV_OUT: "justtext", ENV_NAME: "A"})
+    with pytest.raises(LinkError, match="not a file descriptor"):
+        Links.from_env({ENV_OUT: "B=x", ENV_NAME: "A"})
+    with pytest.raises(LinkError, match="QUADMANIP_LINK_NAME"):
+        Links.from_env({ENV_IN: "B=3"})
+    r, w = make_pipe()
+    os.close(r)
+    os.close(w)
+    with pytest.raises(LinkError, match="not open"):
+        Links.from_env({ENV_IN: f"B={r}", ENV_NAME: "A"})
+    r, w = make_pipe()
+    try:
+        with pytest.raises(LinkError, match="QUADMANIP_LINK_BLOCK_S"):
+            Links.from_env({ENV_IN: f"B={r}", ENV_NAME: "A", ENV_BLOCK: "-1"})
+        links = Links.from_env({ENV_IN: f"B={r}", ENV_NAME: "A", ENV_BLOCK: "0.25"})
+        assert links.block_s == 0.25 and links.readable == [r]
+    finally:
+        os.close(r)
+        os.close(w)
+    assert links_enabled("1") and not links_enabled("0") and links_enabled("")
+    with pytest.raises(LinkError, match="QUADMANIP_LINKS"):
+        links_enabled("yes")
+
+
+def test_make_links_gives_every_process_a_pipe_to_every_other():
+    env, fds, made = make_links(["p", "q", "r"], 0.0)
+    try:
+        assert len(made) == 12 and sorted(f for v in fds.values() for f in v) == sorted(made)
+        for n in "pqr":
+            e = env[n]
+            assert e[ENV_NAME] == n and e[ENV_BLOCK] == "0"
+            outs = dict(x.split("=") for x in e[ENV_OUT].split(","))
+            ins = dict(x.split("=") for x in e[ENV_IN].split(","))
+            assert set(outs) == set(ins) == set("pqr") - {n}
+        # p's pipe to q is the one q reads from p
+        w = int(dict(x.split("=") for x in env["p"][ENV_OUT].split(","))["q"])
+        r = int(dict(x.split("=") for x in env["q"][ENV_IN].split(","))["p"])
+        os.write(w, b"hi")
+        assert os.read(r, 2) == b"hi"
+    finally:
+        for fd in made:
+            os.close(fd)
