@@ -311,6 +311,247 @@ def fast_serialize(msg) -> bytes:
     return serialize_message(msg)
 
 
+# ---------------------------------------------------------------------------------------- reading
+class _RGen:
+    """Source of one generated reader: ``o`` is the read offset into ``b`` (the encapsulation
+    included); ``rem``/``mod`` what is known of ``o - 4`` when the function is generated."""
+
+    def __init__(self, consts: dict):
+        self.lines: list[str] = []
+        self.consts = consts
+        self.rem, self.mod = 0, 8
+        self.fmt = ""
+        self.targets: list[str] = []
+        self.n_vars = 0
+
+    def var(self, prefix: str) -> str:
+        self.n_vars += 1
+        return f"{prefix}{self.n_vars}"
+
+    const = _Gen.const
+
+    def emit(self, line: str) -> None:
+        self.flush()
+        self.lines.append(line)
+
+    def flush(self) -> None:
+        if self.fmt:
+            st = struct.Struct("<" + self.fmt)
+            if self.targets:
+                name = self.const(st.unpack_from, "up")
+                lhs = ", ".join(self.targets) + ("," if len(self.targets) == 1 else "")
+                self.lines.append(f"{lhs} = {name}(b, o)")
+            self.lines.append(f"o += {st.size}")
+            self.fmt, self.targets = "", []
+
+    def align(self, a: int) -> None:
+        if a == 1:
+            return
+        if a <= self.mod:
+            pad = (-self.rem) % a
+            if pad:
+                self.fmt += f"{pad}x"
+                self.rem = (self.rem + pad) % self.mod
+            return
+        self.emit(f"o += (4 - o) % {a}")
+        self.rem, self.mod = 0, a
+
+    def advance(self, n: int) -> None:
+        self.rem = (self.rem + n) % self.mod
+
+    def unknown(self) -> None:
+        self.rem, self.mod = 0, 1
+
+
+def _check_fields_default(cls) -> bool:
+    """What a message's constructor sets ``_check_fields`` to (ROS_PYTHON_CHECK_FIELDS)."""
+    mod = sys.modules.get(cls.__module__)
+    return getattr(mod, "ros_python_check_fields", "") == "1"
+
+
+def _rstruct(g: _RGen, cls, target: str, depth: int) -> None:
+    """Create the ``cls`` object ``target`` and read its fields into its slots."""
+    slots = [x for x in cls.__slots__ if x != "_check_fields"]
+    types = list(cls.SLOT_TYPES)
+    if not types or len(types) != len(slots):
+        raise Unsupported(f"{cls.__module__}.{cls.__name__}: no fields (or slots and types differ)")
+    if depth > 32:
+        raise Unsupported(f"{cls.__name__}: nesting deeper than 32")
+    c = g.const(cls, "C")
+    g.emit(f"{target} = _new({c})")
+    if "_check_fields" in cls.__slots__:
+        g.emit(f"{target}._check_fields = {_check_fields_default(cls)!r}")
+    for slot, t in zip(slots, types):
+        _rfield(g, t, f"{target}.{slot}", depth)
+
+
+def _rfield(g: _RGen, t, target: str, depth: int) -> None:
+    if isinstance(t, d.BasicType):
+        code, size, _, _ = _prim(t)
+        if t.typename == "octet":
+            raise Unsupported("octet")
+        g.align(size)
+        g.fmt += code
+        g.targets.append(target)
+        g.advance(size)
+    elif isinstance(t, d.AbstractWString):
+        raise Unsupported("wide strings")
+    elif isinstance(t, d.AbstractString):
+        g.align(4)
+        g.emit("n = _U32u(b, o)[0]")
+        g.emit(f"{target} = b[o + 4:o + 3 + n].decode() if n else ''")
+        g.emit("o += 4 + n")
+        g.unknown()
+    elif isinstance(t, d.NamespacedType):
+        v = g.var("v")
+        _rstruct(g, _message_class(t), v, depth + 1)
+        g.emit(f"{target} = {v}")
+    elif isinstance(t, d.Array):
+        _rarray(g, t.value_type, target, t.size, depth)
+    elif isinstance(t, d.AbstractSequence):
+        _rsequence(g, t.value_type, target, depth)
+    else:
+        raise Unsupported(f"type {t!r}")
+
+
+def _rarray(g: _RGen, vt, target: str, n: int, depth: int) -> None:
+    if isinstance(vt, d.BasicType) and vt.typename == "octet":
+        raise Unsupported("octet arrays")
+    if isinstance(vt, d.BasicType) and vt.typename != "boolean":
+        code, size, dtype, _ = _prim(vt)
+        dt = g.const(dtype, "dt")
+        g.align(size)
+        g.emit(f"{target} = _frombuffer(b, {dt}, {n}, o).copy()")
+        g.emit(f"o += {size * n}")
+        g.advance(size * n)
+        return
+    if isinstance(vt, d.BasicType):                 # booleans: a list
+        up = g.const(struct.Struct(f"<{n}?").unpack_from, "up")
+        g.emit(f"{target} = list({up}(b, o))")
+        g.emit(f"o += {n}")
+        g.advance(n)
+        return
+    _relements(g, vt, target, str(n), depth)
+
+
+def _rsequence(g: _RGen, vt, target: str, depth: int) -> None:
+    if isinstance(vt, d.BasicType) and vt.typename == "octet":
+        raise Unsupported("octet sequences")
+    g.align(4)
+    g.emit("c = _U32u(b, o)[0]")
+    g.emit("o += 4")
+    g.advance(4)
+    if isinstance(vt, d.BasicType) and vt.typename != "boolean":
+        code, size, _, tc = _prim(vt)
+        if size > g.mod:
+            pad = f"o += (4 - o) % {size}; "
+        else:
+            k = (-g.rem) % size
+            pad = f"o += {k}; " if k else ""
+        g.emit(f"if c: {pad}{target} = _pyarray({tc!r}, b[o:o + {size} * c]); o += {size} * c")
+        g.emit(f"else: {target} = _pyarray({tc!r})")
+        g.emit(f"if len({target}) != c: raise _Fallback")
+        g.unknown()
+        return
+    if isinstance(vt, d.BasicType):
+        g.emit(f"{target} = list(_struct_unpack_from('<%d?' % c, b, o)); o += c")
+        g.unknown()
+        return
+    _relements(g, vt, target, "c", depth)
+
+
+def _relements(g: _RGen, vt, target: str, count: str, depth: int) -> None:
+    if isinstance(vt, d.NamespacedType):
+        fn = g.const(_reader(_message_class(vt), g.consts), "r")
+        lst = g.var("l")
+        g.emit(f"{lst} = []")
+        g.emit(f"for _ in range({count}):")
+        g.emit(f"    x, o = {fn}(b, o); {lst}.append(x)")
+        g.emit(f"{target} = {lst}")
+    elif isinstance(vt, d.AbstractWString):
+        raise Unsupported("wide strings")
+    elif isinstance(vt, d.AbstractString):
+        lst = g.var("l")
+        g.emit(f"{lst} = []")
+        g.emit(f"for _ in range({count}):")
+        g.emit("    o += (4 - o) % 4; n = _U32u(b, o)[0]")
+        g.emit(f"    {lst}.append(b[o + 4:o + 3 + n].decode() if n else ''); o += 4 + n")
+        g.emit(f"{target} = {lst}")
+    else:
+        raise Unsupported(f"element type {vt!r}")
+    g.unknown()
+
+
+def _rglobals(consts: dict) -> dict:
+    return {"_new": object.__new__, "_U32u": struct.Struct("<I").unpack_from, "_frombuffer": np.frombuffer,
+            "_pyarray": array.array, "_Fallback": _Fallback, "_struct_unpack_from": struct.unpack_from, **consts}
+
+
+_READERS: dict = {}
+
+
+def _reader(cls, consts: dict) -> Callable:
+    """``read(b, o) -> (msg, o)``: one ``cls`` message at offset ``o`` of any alignment (list elements)."""
+    fn = _READERS.get(cls)
+    if fn is None:
+        local: dict = {}
+        g = _RGen(local)
+        g.unknown()
+        _rstruct(g, cls, "m", 0)
+        g.flush()
+        src = "def read(b, o):\n" + "".join(f"    {ln}\n" for ln in g.lines) + "    return m, o\n"
+        ns = _rglobals(local)
+        exec(compile(src, f"<cdr reader {cls.__name__}>", "exec"), ns)
+        fn = _READERS[cls] = ns["read"]
+    return fn
+
+
+_DESERIALIZERS: dict = {}
+
+
+def deserializer(cls) -> Callable[[bytes], Any] | None:
+    """The generated ``bytes -> msg`` of ``cls`` (cached), or None where it is unsupported. The message
+    is built slot by slot, as ``deserialize_message`` would return it (numpy arrays for fixed numeric
+    arrays, ``array.array`` for numeric sequences, lists otherwise, ``_check_fields`` as the
+    constructor sets it); trailing bytes are ignored. Raises ``_Fallback`` (or ``struct.error``,
+    ``ValueError``) for data it does not read: call it through :func:`fast_deserialize`."""
+    if cls in _DESERIALIZERS:
+        return _DESERIALIZERS[cls]
+    fn = None
+    if sys.byteorder == "little":
+        try:
+            consts: dict = {}
+            g = _RGen(consts)
+            _rstruct(g, cls, "m", 0)
+            g.flush()
+            src = ("def deserialize(b):\n    if b[:2] != _LE: raise _Fallback\n    o = 4\n"
+                   + "".join(f"    {ln}\n" for ln in g.lines) + "    return m\n")
+            ns = _rglobals(consts)
+            ns["_LE"] = ENCAPSULATION[:2]
+            exec(compile(src, f"<cdr deserializer {cls.__name__}>", "exec"), ns)
+            fn = ns["deserialize"]
+            fn.source = src
+        except Unsupported:
+            fn = None
+    _DESERIALIZERS[cls] = fn
+    return fn
+
+
+def fast_deserialize(data: bytes, cls):
+    """``deserialize_message(data, cls)``, from the generated reader where there is one (rclpy for
+    the rest, and for data the reader does not take: rclpy's errors for bad data)."""
+    fn = _DESERIALIZERS.get(cls, False)
+    if fn is False:
+        fn = deserializer(cls)
+    if fn is not None:
+        try:
+            return fn(data)
+        except (_Fallback, struct.error, ValueError, IndexError, UnicodeDecodeError):
+            pass
+    from rclpy.serialization import deserialize_message
+    return deserialize_message(data, cls)
+
+
 ENV = "QUADMANIP_CDR"
 
 
@@ -327,4 +568,14 @@ def default_serializer() -> Callable[[Any], bytes]:
     raise ValueError(f"{ENV}={mode!r}: must be 'writer' (default) or 'rclpy'")
 
 
-__all__ = ["ENCAPSULATION", "ENV", "Unsupported", "default_serializer", "fast_serialize", "serializer"]
+def default_deserializer() -> Callable[[bytes, Any], Any]:
+    """What the lean loop reads the loop links' frames with (``quadmanip_ros.link``):
+    :func:`fast_deserialize`, or rclpy's ``deserialize_message`` with ``QUADMANIP_CDR=rclpy``."""
+    if default_serializer() is fast_serialize:
+        return fast_deserialize
+    from rclpy.serialization import deserialize_message
+    return deserialize_message
+
+
+__all__ = ["ENCAPSULATION", "ENV", "Unsupported", "default_deserializer", "default_serializer", "deserializer",
+           "fast_deserialize", "fast_serialize", "serializer"]

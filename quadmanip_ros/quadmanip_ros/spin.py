@@ -341,9 +341,9 @@ class LeanLoop:
     def __init__(self, executor: LeanExecutor, slow_period_s: float = 0.1, local: bool | None = None,
                  links: "Links | None" = None):
         from rclpy.impl.implementation_singleton import rclpy_implementation
-        from rclpy.serialization import deserialize_message
+        from .cdr import default_deserializer
         self._rclpy = rclpy_implementation
-        self._deserialize = deserialize_message
+        self._deserialize = default_deserializer()
         self.ex = executor
         if local is None:
             local = local_delivery_enabled()

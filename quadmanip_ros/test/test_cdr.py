@@ -128,6 +128,48 @@ def test_random_messages_serialise_as_rclpy_does(cls):
         assert deserialize_message(ours, cls) == msg
 
 
+@pytest.mark.parametrize("cls", CLASSES, ids=lambda c: f"{c.__module__.split('.')[0]}.{c.__name__}")
+def test_random_messages_deserialise_as_rclpy_does(cls):
+    rng = random.Random(hash(cls.__name__) & 0xFFF0)
+    for trial in range(6):
+        msg = cls() if trial == 0 else _fill(cls(), rng)
+        for data in (serialize_message(msg), cdr.fast_serialize(msg)):
+            ours = cdr.fast_deserialize(data, cls)
+            theirs = deserialize_message(data, cls)
+            assert type(ours) is cls and ours == theirs == msg, (cls.__name__, trial)
+            _same_kinds(ours, theirs)
+
+
+def _same_kinds(a, b) -> None:
+    """The slots hold the same kinds of value as rclpy's (numpy arrays of the dtype, writable;
+    array.array of the typecode; lists; nested messages), recursively."""
+    for slot in type(a).__slots__:
+        x, y = getattr(a, slot), getattr(b, slot)
+        assert type(x) is type(y), (type(a).__name__, slot, type(x), type(y))
+        if isinstance(x, np.ndarray):
+            assert x.dtype == y.dtype and x.shape == y.shape and x.flags.writeable
+        elif isinstance(x, array.array):
+            assert x.typecode == y.typecode
+        elif hasattr(type(x), "_fields_and_field_types"):
+            _same_kinds(x, y)
+        elif isinstance(x, list):
+            for u, v in zip(x, y):
+                if hasattr(type(u), "_fields_and_field_types"):
+                    _same_kinds(u, v)
+
+
+def test_bad_data_gets_rclpys_error():
+    from quadmanip_msgs.msg import Measurement
+    good = cdr.fast_serialize(Measurement(tick=5))
+    assert cdr.fast_deserialize(good + b"trailing", Measurement).tick == 5
+    for bad in (good[:30], b"\x01\x00\x00\x00" + good[4:]):     # cut short; big-endian encapsulation
+        with pytest.raises(Exception) as ours:
+            cdr.fast_deserialize(bad, Measurement)
+        with pytest.raises(Exception) as theirs:
+            deserialize_message(bad, Measurement)
+        assert type(ours.value) is type(theirs.value)
+
+
 def test_the_loop_messages_have_a_writer_and_empty_classes_do_not():
     from builtin_interfaces.msg import Time
     from diagnostic_msgs.msg import DiagnosticArray
