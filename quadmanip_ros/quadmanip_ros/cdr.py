@@ -179,7 +179,9 @@ def _gen_array(g: _Gen, vt, expr: str, n: int, depth: int) -> None:
         code, size, dtype, _ = _prim(vt)
         dt = g.const(dtype, "dt")
         g.emit(f"{var} = {expr}")
-        g.emit(f"if type({var}) is not _ndarray or {var}.dtype is not {dt} or {var}.size != {n}: raise _Fallback")
+        # (a dtype equal to the planned one need not be the same object: numba's results are not)
+        g.emit(f"if type({var}) is not _ndarray or ({var}.dtype is not {dt} and {var}.dtype != {dt}) "
+               f"or {var}.size != {n}: raise _Fallback")
         g.align(size)
         g.emit(f"b += {var}.tobytes()")
         g.advance(size * n)

@@ -212,6 +212,19 @@ def test_a_value_the_setters_would_not_store_goes_to_rclpy():
     assert cdr.fast_serialize(js) == serialize_message(js)
 
 
+def test_an_equal_dtype_that_is_another_object_is_written_not_handed_to_rclpy(monkeypatch):
+    import pickle
+
+    from quadmanip_msgs.msg import TaskReference
+    m = TaskReference()
+    m.chi = np.arange(6.0)
+    m.dchi = pickle.loads(pickle.dumps(np.ones(6)))         # dtype float64, not the singleton
+    assert m.dchi.dtype is not np.dtype(np.float64) and m.dchi.dtype == np.float64
+    import rclpy.serialization
+    monkeypatch.setattr(rclpy.serialization, "serialize_message", lambda msg: pytest.fail("fell back"))
+    assert deserialize_message(cdr.fast_serialize(m), TaskReference) == m
+
+
 def test_a_non_contiguous_array_is_written_in_order():
     from quadmanip_msgs.msg import Measurement
     m = Measurement()
