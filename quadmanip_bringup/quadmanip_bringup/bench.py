@@ -99,6 +99,16 @@ def _stats(values: list[float]) -> dict[str, float]:
 
 
 # ---------------------------------------------------------------------------------------- engine
+def _with_env(key: str, value: str, fn):
+    """``fn()`` with ``os.environ[key] = value``, the environment restored after."""
+    saved = {key: os.environ.get(key)}
+    os.environ[key] = value
+    try:
+        return fn()
+    finally:
+        restore_environ(saved)
+
+
 def engine_rtf(scenario, record: bool, workdir: pathlib.Path, fused: bool = True) -> dict[str, Any]:
     """Real-time factor of one in-process engine run (construction not timed); ``fused=False``: every
     tick through the stages' Python methods (no compiled_engine block)."""
@@ -594,7 +604,12 @@ def run_bench(quick: bool = False, deploys=DEPLOY_ORDER, engine_duration: float 
               ros_duration: float | None = None, scenario_name: str = "paper", log=print,
               variants=DEFAULT_VARIANTS, realtime_variants=REALTIME_VARIANTS,
               realtime_duration: float | None = None, soak_duration: float | None = None,
-              engine: bool = True, realtime_no_record: bool = True, soak_clock: str = "realtime") -> dict[str, Any]:
+              engine: bool = True, realtime_no_record: bool = True, soak_clock: str = "realtime",
+              repeat: int = 1) -> dict[str, Any]:
+    """``repeat``: lockstep runs per case (deployment, recorder, variant), interleaved; each case's
+    record is then its median run, with every run's loop factor in ``repeats``."""
+    if repeat < 1:
+        raise ValueError(f"repeat must be >= 1, got {repeat}")
     engine_duration = engine_duration or (3.0 if quick else 30.0)
     ros_duration = ros_duration or (2.0 if quick else 10.0)
     realtime_duration = realtime_duration or (5.0 if quick else 60.0)
@@ -604,7 +619,8 @@ def run_bench(quick: bool = False, deploys=DEPLOY_ORDER, engine_duration: float 
         "schema": SCHEMA, "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "quick": quick, "git": git_commit(), "machine": machine_info(),
         "scenario": {"name": sc_engine.name, "seed": sc_engine.seed, "engine_duration_s": engine_duration,
-                     "ros_duration_s": ros_duration, "realtime_duration_s": realtime_duration,
+                     "ros_duration_s": ros_duration, "lockstep_repeat": repeat,
+                     "realtime_duration_s": realtime_duration,
                      "soak_duration_s": soak_duration, "soak_clock": soak_clock if soak_duration else None},
         "variants": {v: VARIANTS[v] for v in dict.fromkeys((*variants, *realtime_variants))}}
     work = pathlib.Path(tempfile.mkdtemp(prefix="quadmanip-bench-"))
@@ -615,31 +631,26 @@ def run_bench(quick: bool = False, deploys=DEPLOY_ORDER, engine_duration: float 
             log(f"bench: engine, no recording, per tick (no fused block) ({engine_duration:g} s sim)")
             result["engine"]["no_record_per_tick"] = engine_rtf(sc_engine, False, work, fused=False)
             log(f"bench: engine, no recording, no compiled kernels ({engine_duration:g} s sim)")
-            saved = {"QUADMANIP_COMPILED": os.environ.get("QUADMANIP_COMPILED")}
-            os.environ["QUADMANIP_COMPILED"] = "0"
-            try:
-                result["engine"]["no_record_uncompiled"] = engine_rtf(sc_engine, False, work)
-            finally:
-                restore_environ(saved)
+            result["engine"]["no_record_uncompiled"] = _with_env(
+                "QUADMANIP_COMPILED", "0", lambda: engine_rtf(sc_engine, False, work))
             log(f"bench: engine, recording ({engine_duration:g} s sim)")
             result["engine"]["record"] = engine_rtf(sc_engine, True, work)
             log(f"bench: engine, recording, rclpy's serialize_message ({engine_duration:g} s sim)")
-            saved = {"QUADMANIP_CDR": os.environ.get("QUADMANIP_CDR")}
-            os.environ["QUADMANIP_CDR"] = "rclpy"
-            try:
-                result["engine"]["record_rclpy_cdr"] = engine_rtf(sc_engine, True, work)
-            finally:
-                restore_environ(saved)
+            result["engine"]["record_rclpy_cdr"] = _with_env(
+                "QUADMANIP_CDR", "rclpy", lambda: engine_rtf(sc_engine, True, work))
             log("bench: per-core timings (recording engine run with timers)")
             result["cores_us"] = core_timings(sc_engine, work)
         lock: dict[str, dict] = {v: {} for v in variants}
         for d in deploys:
             for record in (True, False):
-                for v in variants:   # interleaved: the variants of one case follow each other
-                    log(f"bench: lockstep {d}, recorder {'on' if record else 'off'}, {v} "
-                        f"({ros_duration:g} s sim)")
-                    lock[v].setdefault(d, {})["record" if record else "no_record"] = \
-                        ros_run(sc_ros, d, work, record, v)
+                runs: dict[str, list] = {v: [] for v in variants}
+                for rep in range(repeat):
+                    for v in variants:   # interleaved: the variants of one case follow each other
+                        log(f"bench: lockstep {d}, recorder {'on' if record else 'off'}, {v} "
+                            f"({ros_duration:g} s sim)" + (f", run {rep + 1} of {repeat}" if repeat > 1 else ""))
+                        runs[v].append(ros_run(sc_ros, d, work, record, v))
+                for v in variants:
+                    lock[v].setdefault(d, {})["record" if record else "no_record"] = median_run(runs[v])
         if deploys:
             result["lockstep"] = lock
         if realtime_variants:
@@ -663,6 +674,18 @@ def run_bench(quick: bool = False, deploys=DEPLOY_ORDER, engine_duration: float 
     result["machine"]["loadavg_end"] = list(os.getloadavg())
     result["targets"] = targets(result)
     return result
+
+
+def median_run(runs: list[dict]) -> dict:
+    """The run record of the median loop factor among ``runs`` (the lower of the two middle ones
+    for an even count; failed runs rank below every other), with ``repeats``: each run's factor in
+    order (None: failed). One run is returned as it is."""
+    if len(runs) == 1:
+        return runs[0]
+    ranked = sorted(runs, key=lambda r: (_lock_rtf(r) is not None, _lock_rtf(r) or 0.0))
+    out = dict(ranked[(len(ranked) - 1) // 2])
+    out["repeats"] = [_lock_rtf(r) for r in runs]
+    return out
 
 
 def _lock_rtf(v: dict | None) -> float | None:
@@ -793,7 +816,9 @@ def markdown(r: dict[str, Any]) -> str:
     if lock:
         vs = list(lock)
         lines += [f"## ROS graph, lockstep ({s['ros_duration_s']:g} s sim): real-time factor of the tick loop", "",
-                  "Ratio = variant / baseline, same run. CPU: cores used per process during the loop.", "",
+                  "Ratio = variant / baseline, same run. CPU: cores used per process during the loop."
+                  + (f" Each case: the median of {s['lockstep_repeat']} runs [min-max], interleaved with the other "
+                     "variants' runs." if s.get("lockstep_repeat", 1) > 1 else ""), "",
                   "| deployment | recorder | " + " | ".join(f"`{v}`" for v in vs) + " | target |",
                   "|---|---|" + "---|" * len(vs) + "---|"]
         for d in DEPLOY_ORDER:
@@ -811,7 +836,9 @@ def markdown(r: dict[str, Any]) -> str:
                         cells.append(f"failed: {run.get('error', '')[:60]}")
                     else:
                         ratio = f" ({x / base:.2f})" if base and v != BASELINE else ""
-                        cells.append(f"{x:.2f}x{ratio}")
+                        reps = [y for y in run.get("repeats") or () if y is not None]
+                        spread = f" [{min(reps):.2f}-{max(reps):.2f}]" if len(reps) > 1 else ""
+                        cells.append(f"{x:.2f}x{spread}{ratio}")
                 tgt = f">= {TARGETS[d]:g}x" if rec == "record" else ""
                 lines.append(f"| {d} | {'on' if rec == 'record' else 'off'} | " + " | ".join(cells) + f" | {tgt} |")
         lines += ["", "CPU per process (cores) during the loop, recorder on:", ""]
@@ -917,6 +944,8 @@ def add_parser(sub) -> None:
     p.add_argument("--no-engine", action="store_true", help="skip the in-process engine and per-core timings")
     p.add_argument("--engine-duration", type=float, help="sim seconds of the engine runs (default 30, quick 3)")
     p.add_argument("--ros-duration", type=float, help="sim seconds of the lockstep runs (default 10, quick 2)")
+    p.add_argument("--repeat", type=int, default=1, metavar="N",
+                   help="lockstep runs per case, interleaved; the table shows the median [min-max] (default 1)")
     p.add_argument("--realtime-duration", type=float, help="seconds of the realtime runs (default 60, quick 5)")
     p.add_argument("--soak", nargs="?", type=float, const=600.0, default=None, metavar="SECONDS",
                    help=f"also a soak run: realtime aircraft with the recorder, {SOAK_VARIANT}, RSS of every "
@@ -929,6 +958,9 @@ def add_parser(sub) -> None:
 
 
 def main(args) -> int:
+    if args.repeat < 1:
+        print(f"quadmanip bench: --repeat {args.repeat}: must be at least 1", file=sys.stderr)
+        return 2
     deploys = () if args.no_ros or args.no_lockstep else tuple(args.deploy or DEPLOY_ORDER)
     rt = () if args.no_ros or args.no_realtime else tuple(args.realtime_variant or REALTIME_VARIANTS)
     try:
@@ -936,7 +968,7 @@ def main(args) -> int:
                       log=lambda s: print(s, file=sys.stderr, flush=True),
                       variants=tuple(args.variant or DEFAULT_VARIANTS), realtime_variants=rt,
                       realtime_duration=args.realtime_duration, soak_duration=args.soak,
-                      engine=not args.no_engine, soak_clock=args.soak_clock)
+                      engine=not args.no_engine, soak_clock=args.soak_clock, repeat=args.repeat)
     except ScenarioError as exc:
         print(f"quadmanip bench: {exc}", file=sys.stderr)
         return 2

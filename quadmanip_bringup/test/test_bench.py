@@ -172,3 +172,15 @@ def test_loss_counts_missing_messages_and_a_topic_absent_from_the_bag(tmp_path):
     assert "/clock" not in d["recorder_lost"] and "/clock" in {t.full() for t in RECORDED}
     assert d["recorder_lost_total"] == 31
     assert "hops_us" not in d
+
+
+def test_median_run_of_repeated_lockstep_runs():
+    from quadmanip_bringup.bench import _lock_rtf, median_run
+    runs = [{"available": True, "loop_real_time_factor": x, "n": i} for i, x in enumerate((1.5, 2.6, 1.7))]
+    m = median_run(runs)
+    assert m["n"] == 2 and _lock_rtf(m) == 1.7 and m["repeats"] == [1.5, 2.6, 1.7]
+    failed = {"available": False, "error": "x"}
+    m = median_run([runs[0], failed, runs[1], runs[2]])      # even count: the lower middle; failed ranks lowest
+    assert m["n"] == 0 and m["repeats"] == [1.5, None, 2.6, 1.7]
+    assert median_run([runs[1]]) is runs[1] and "repeats" not in runs[1]
+    assert median_run([failed, failed])["available"] is False

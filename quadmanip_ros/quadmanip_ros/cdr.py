@@ -241,6 +241,16 @@ def _gen_elements(g: _Gen, vt, var: str, depth: int) -> None:
     g.unknown()
 
 
+def _define(head: str, lines: list[str], tail: str, ns: dict, label: str) -> Callable:
+    """Compile the function ``head`` + ``lines`` (its body, indented here) + ``tail`` in ``ns``; the
+    function keeps its source (``.source``) for a reader of the generated code."""
+    src = head + "".join(f"    {ln}\n" for ln in lines) + tail
+    exec(compile(src, f"<cdr {label}>", "exec"), ns)
+    fn = ns[head.split()[1].split("(")[0]]
+    fn.source = src
+    return fn
+
+
 _WRITERS: dict = {}
 
 
@@ -259,10 +269,8 @@ def _writer(cls, consts: dict) -> Callable:
         g.unknown()
         _gen_struct(g, cls, "m", 0)
         g.flush()
-        src = "def write(b, m):\n" + "".join(f"    {ln}\n" for ln in g.lines or ["pass"])
-        ns = _globals(local)
-        exec(compile(src, f"<cdr writer {cls.__name__}>", "exec"), ns)
-        fn = _WRITERS[cls] = ns["write"]
+        fn = _WRITERS[cls] = _define("def write(b, m):\n", g.lines or ["pass"], "", _globals(local),
+                                     f"writer {cls.__name__}")
     return fn
 
 
@@ -282,13 +290,8 @@ def serializer(cls) -> Callable[[Any], bytes] | None:
             g = _Gen(consts)
             _gen_struct(g, cls, "m", 0)
             g.flush()
-            src = ("def serialize(m):\n    b = bytearray(_ENC)\n" + "".join(f"    {ln}\n" for ln in g.lines)
-                   + "    return bytes(b)\n")
-            ns = _globals(consts)
-            ns["_ENC"] = ENCAPSULATION
-            exec(compile(src, f"<cdr serializer {cls.__name__}>", "exec"), ns)
-            fn = ns["serialize"]
-            fn.source = src
+            fn = _define("def serialize(m):\n    b = bytearray(_ENC)\n", g.lines, "    return bytes(b)\n",
+                         {**_globals(consts), "_ENC": ENCAPSULATION}, f"serializer {cls.__name__}")
         except Unsupported:
             fn = None
     _SERIALIZERS[cls] = fn
@@ -501,10 +504,8 @@ def _reader(cls, consts: dict) -> Callable:
         g.unknown()
         _rstruct(g, cls, "m", 0)
         g.flush()
-        src = "def read(b, o):\n" + "".join(f"    {ln}\n" for ln in g.lines) + "    return m, o\n"
-        ns = _rglobals(local)
-        exec(compile(src, f"<cdr reader {cls.__name__}>", "exec"), ns)
-        fn = _READERS[cls] = ns["read"]
+        fn = _READERS[cls] = _define("def read(b, o):\n", g.lines, "    return m, o\n", _rglobals(local),
+                                     f"reader {cls.__name__}")
     return fn
 
 
@@ -526,13 +527,9 @@ def deserializer(cls) -> Callable[[bytes], Any] | None:
             g = _RGen(consts)
             _rstruct(g, cls, "m", 0)
             g.flush()
-            src = ("def deserialize(b):\n    if b[:2] != _LE: raise _Fallback\n    o = 4\n"
-                   + "".join(f"    {ln}\n" for ln in g.lines) + "    return m\n")
-            ns = _rglobals(consts)
-            ns["_LE"] = ENCAPSULATION[:2]
-            exec(compile(src, f"<cdr deserializer {cls.__name__}>", "exec"), ns)
-            fn = ns["deserialize"]
-            fn.source = src
+            fn = _define("def deserialize(b):\n    if b[:2] != _LE: raise _Fallback\n    o = 4\n", g.lines,
+                         "    return m\n", {**_rglobals(consts), "_LE": ENCAPSULATION[:2]},
+                         f"deserializer {cls.__name__}")
         except Unsupported:
             fn = None
     _DESERIALIZERS[cls] = fn

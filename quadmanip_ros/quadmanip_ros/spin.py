@@ -492,18 +492,7 @@ class LeanLoop:
             if self.ex.stale:
                 return
         for ptr in ready_t:
-            tmr, st = self._timers[ptr]
-            h = tmr.handle
-            if not h.is_timer_ready():      # cancelled timers (rcl reports them ready)
-                continue
-            t0 = pc()
-            h.call_timer()
-            tmr.callback()
-            st[1] += pc() - t0
-            st[3] += 1
-            if bus is not None and bus.queue:
-                bus.drain()
-            if self.ex.stale:
+            if self._call_timer(*self._timers[ptr]):
                 return
         # one take per ready subscription per turn (as rclpy's executors do): taking one subscription
         # empty let a topic that is refilled while it is served (the lockstep measurement: the next
@@ -549,25 +538,29 @@ class LeanLoop:
             self._next_slow = now + self.slow_period_ns
             self._slow()
 
-    def _run_due_timers(self) -> None:
-        """Call the loop's timers that are due (what a wait would have reported), draining after each."""
+    def _call_timer(self, tmr, st) -> bool:
+        """Call ``tmr`` if it is due (rcl reports cancelled timers ready: they are not), then drain the
+        local queue. True if the loop must rebuild (an entity was created or destroyed)."""
+        h = tmr.handle
+        try:
+            if not h.is_timer_ready():
+                return False
+        except Exception:           # destroyed meanwhile: the rebuild drops it
+            return self.ex.stale
         pc = time.perf_counter_ns
-        bus = self.bus
+        t0 = pc()
+        h.call_timer()
+        tmr.callback()
+        st[1] += pc() - t0
+        st[3] += 1
+        if self.bus is not None and self.bus.queue:
+            self.bus.drain()
+        return self.ex.stale
+
+    def _run_due_timers(self) -> None:
+        """Call the loop's timers that are due (what a wait would have reported)."""
         for tmr, st in list(self._timers.values()):
-            h = tmr.handle
-            try:
-                if not h.is_timer_ready():
-                    continue
-            except Exception:       # destroyed meanwhile: the rebuild drops it
-                continue
-            t0 = pc()
-            h.call_timer()
-            tmr.callback()
-            st[1] += pc() - t0
-            st[3] += 1
-            if bus is not None and bus.queue:
-                bus.drain()
-            if self.ex.stale:
+            if self._call_timer(tmr, st):
                 return
 
     def _timer_wait_ns(self) -> int:
