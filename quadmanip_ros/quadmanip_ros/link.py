@@ -126,7 +126,6 @@ class Links:
         self.routes: dict[str, list[_Out]] = {}     # our topic -> the peers that read it
         self.served: dict[str, str] = {}            # topic we read -> its type, published by a peer
         self.pending: list[tuple[str, bytes]] = []  # frames read with the hellos (before the loop)
-        self._publishes: dict[str, str] = {}
 
     @classmethod
     def from_env(cls, env: dict[str, str] | None = None, block_s: float | None = None) -> "Links | None":
@@ -154,7 +153,6 @@ class Links:
     def handshake(self, publishes: dict[str, str], subscribes: dict[str, str], timeout_s: float = 30.0) -> dict:
         """Tell every peer what this process publishes and subscribes to ({topic: type}), hear theirs
         (at most ``timeout_s``), and set the routes. Returns {peer: what it said} (None: silent)."""
-        self._publishes = dict(publishes)
         pub_list = list(publishes)
         body = json.dumps({"name": self.name, "publishes": pub_list, "types": publishes,
                            "subscribes": subscribes}).encode()

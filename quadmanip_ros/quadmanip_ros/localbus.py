@@ -189,7 +189,7 @@ class _Detached:
         setattr(self, LATEST_ONLY_ATTR, bool(getattr(sub, LATEST_ONLY_ATTR, False)))
 
 
-def _type_name(cls) -> str:
+def type_name(cls) -> str:
     """``pkg/msg/Type`` of a generated message class."""
     return f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
 
@@ -197,10 +197,6 @@ def _type_name(cls) -> str:
 def eligible_sub(sub) -> bool:
     """A subscription local delivery (and a loop link) may serve: message-only callback, not raw,
     volatile."""
-    return _eligible_sub(sub)
-
-
-def _eligible_sub(sub) -> bool:
     if type(sub) is _Detached:
         return True
     return (not sub.raw and sub._callback_type is sub.CallbackType.MessageOnly
@@ -249,7 +245,7 @@ class LocalBus:
         for node in nodes:
             st = stats_of(node)
             for s in list(node.subscriptions) + self._detached.get(id(node), []):
-                if _eligible_sub(s):
+                if eligible_sub(s):
                     subs.setdefault((s.topic_name, s.msg_type), []).append((s, st))
                     node_of[id(s)] = node
             for p in node.publishers:
@@ -267,7 +263,7 @@ class LocalBus:
         self.link_routes = {}
         for key, readers in subs.items():
             targets = [(s.callback, st) for s, st in readers]
-            if key[0] in self.linked and _type_name(key[1]) == self.linked[key[0]]:
+            if key[0] in self.linked and type_name(key[1]) == self.linked[key[0]]:
                 # a peer process sends this topic through a link: every reader here is served by it
                 self.link_routes[key[0]] = (key[1], targets, bool(getattr(readers[0][0], LATEST_ONLY_ATTR, False)))
                 if key in pubs:         # published here too: local delivery as well

@@ -42,7 +42,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
 from .link import Links
-from .localbus import BACKGROUND_ATTR, LATEST_ONLY_ATTR, LocalBus, eligible_sub
+from .localbus import BACKGROUND_ATTR, LATEST_ONLY_ATTR, LocalBus, eligible_sub, type_name
 from .tap import RecordTap
 
 
@@ -131,10 +131,6 @@ def make_executor(kind: str = "events"):
     raise ValueError(f"unknown executor {kind!r} ({' | '.join(EXECUTORS)})")
 
 
-def _type_name(cls) -> str:
-    return f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
-
-
 def loop_topics(nodes, subscribe: bool = True) -> tuple[dict[str, str], dict[str, str]]:
     """({topic: type} published, {topic: type} subscribed) by ``nodes``, as a loop link's hello says
     it: volatile publishers; subscriptions local delivery may serve (none without ``subscribe``: a
@@ -145,11 +141,11 @@ def loop_topics(nodes, subscribe: bool = True) -> tuple[dict[str, str], dict[str
     for n in nodes:
         for p in n.publishers:
             if p.qos_profile.durability == DurabilityPolicy.VOLATILE:
-                pubs[p.topic_name] = _type_name(p.msg_type)
+                pubs[p.topic_name] = type_name(p.msg_type)
         if subscribe:
             for sb in n.subscriptions:
                 if eligible_sub(sb):
-                    subs[sb.topic_name] = _type_name(sb.msg_type)
+                    subs[sb.topic_name] = type_name(sb.msg_type)
     return pubs, subs
 
 
@@ -363,6 +359,7 @@ class LeanLoop:
         self._stack = None
         self._next_slow = 0
         self._next_rcl_poll = 0
+        self._timers_due = 0            # with links: perf_counter ns when the earliest timer is due
 
     # -- the entity sets
     def _close(self) -> None:
@@ -377,6 +374,7 @@ class LeanLoop:
         self._close()
         self.ex.stale = False
         stack = ExitStack()
+        self._timers_due = 0            # a timer may have been created: look at them all next turn
         subs, timers, services, clients, guards, waitables = [], [], [], [], [], []
         for node in self.ex.order:
             # take ns, callback ns, takes, calls, messages skipped by latest-only subscriptions
@@ -448,15 +446,19 @@ class LeanLoop:
                 ready = fds
             else:
                 if timeout_ns:
-                    timeout_ns = max(0, min(timeout_ns, self._timer_wait_ns(), self._next_rcl_poll - pc()))
+                    wait = self._timer_wait_ns()
+                    self._timers_due = pc() + wait
+                    timeout_ns = max(0, min(timeout_ns, wait, self._next_rcl_poll - pc()))
                 ready = select.select(fds, [], [], timeout_ns / 1e9)[0] if fds else []
             if ready or links.pending:
                 self._deliver_links(ready)
                 if self.ex.stale:
                     return
-            self._run_due_timers()
-            if self.ex.stale:
-                return
+            if pc() >= self._timers_due:    # not before the earliest timer is due (or not known)
+                self._timers_due = 0
+                self._run_due_timers()
+                if self.ex.stale:
+                    return
             now = pc()
             if now < self._next_rcl_poll and not (bus.queue or bus.background):
                 if now >= self._next_slow:
