@@ -242,14 +242,65 @@ def _children() -> dict[int, str]:
     return out
 
 
+def parse_proc_stat(text: str) -> tuple[int, int, int]:
+    """(total, idle, steal) jiffies of the machine from ``/proc/stat``'s ``cpu`` line (idle includes
+    iowait; total is user..steal, guest time being part of user)."""
+    for line in text.splitlines():
+        f = line.split()
+        if f and f[0] == "cpu":
+            v = [int(x) for x in f[1:9]] + [0] * max(0, 8 - len(f[1:9]))
+            return sum(v), v[3] + v[4], v[7]
+    raise ValueError("/proc/stat: no 'cpu' line")
+
+
+def parse_psi_some(text: str) -> int:
+    """``total`` of the ``some`` line of a PSI file (``/proc/pressure/cpu``): µs during which at least
+    one runnable task waited for a CPU."""
+    for line in text.splitlines():
+        if line.startswith("some "):
+            for part in line.split()[1:]:
+                k, _, v = part.partition("=")
+                if k == "total":
+                    return int(v)
+    raise ValueError("PSI: no 'some ... total=' line")
+
+
+def machine_sample() -> tuple[float, int, int, int, int | None] | None:
+    """(time.time(), total, idle, steal jiffies, CPU pressure µs or None) now; None without /proc/stat."""
+    try:
+        total, idle, steal = parse_proc_stat(pathlib.Path("/proc/stat").read_text())
+    except (OSError, ValueError):
+        return None
+    try:
+        psi = parse_psi_some(pathlib.Path("/proc/pressure/cpu").read_text())
+    except (OSError, ValueError):
+        psi = None
+    return time.time(), total, idle, steal, psi
+
+
+def machine_window(a, b, hz: int) -> dict[str, float | None]:
+    """What the whole machine did between two ``machine_sample`` s: ``busy_cores`` (CPU seconds used
+    per wall second, every process), ``steal_pct`` (share of CPU time the hypervisor gave elsewhere),
+    ``cpu_pressure_pct`` (share of wall time in which a runnable task waited for a CPU)."""
+    dt = max(b[0] - a[0], 1e-9)
+    dtotal = max(b[1] - a[1], 1)
+    out = {"wall_s": dt, "busy_cores": (dtotal - (b[2] - a[2]) - (b[3] - a[3])) / hz / dt,
+           "steal_pct": 100.0 * (b[3] - a[3]) / dtotal, "cpu_pressure_pct": None}
+    if a[4] is not None and b[4] is not None:
+        out["cpu_pressure_pct"] = 100.0 * (b[4] - a[4]) / 1e6 / dt
+    return out
+
+
 class ProcSampler:
     """Samples, every ``period_s`` on a thread, the CPU seconds (utime + stime) and the resident set
-    (VmRSS) of every child process of the bench: (wall time.time(), cpu_s, rss_kB) per process name."""
+    (VmRSS) of every child process of the bench: (wall time.time(), cpu_s, rss_kB) per process name;
+    and the whole machine (``machine_sample``), to tell a slow run of the code from a busy machine."""
 
     def __init__(self, period_s: float = 0.5):
         import threading
         self.period_s = period_s
         self.samples: dict[str, list[tuple[float, float, int]]] = {}
+        self.machine_samples: list[tuple] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._hz = os.sysconf("SC_CLK_TCK")
@@ -264,6 +315,9 @@ class ProcSampler:
 
     def _run(self) -> None:
         while not self._stop.is_set():
+            ms = machine_sample()
+            if ms is not None:
+                self.machine_samples.append(ms)
             now = time.time()
             for pid, name in _children().items():
                 try:
@@ -279,6 +333,13 @@ class ProcSampler:
                     continue
                 self.samples.setdefault(name, []).append((now, cpu, rss))
             self._stop.wait(self.period_s)
+
+    def machine(self, t0: float | None, t1: float | None) -> dict[str, float | None] | None:
+        """``machine_window`` over [t0, t1] (the tick loop); None with fewer than two samples in it."""
+        win = [x for x in self.machine_samples if (t0 is None or x[0] >= t0) and (t1 is None or x[0] <= t1)]
+        if len(win) < 2:
+            return None
+        return machine_window(win[0], win[-1], self._hz)
 
     def summary(self, t0: float | None, t1: float | None, warmup_s: float = 0.0) -> dict[str, Any]:
         """Per process, over the wall window [t0, t1] (the tick loop): ``cpu_cores`` (CPU seconds per
@@ -505,6 +566,7 @@ def ros_run(scenario, deploy: str, workdir: pathlib.Path, record: bool = True, v
             failed["realtime"] = rt[-1]
         t_start, t_end = _plant_loop_window(out / "logs") if (out / "logs").is_dir() else (None, None)
         failed["processes"] = sampler.summary(t_start, t_end, rss_warmup_s)
+        failed["machine_window"] = sampler.machine(t_start, t_end)
         if record and (out / "metadata.yaml").is_file() and (out / "logs").is_dir():
             # the runner finalised the bag up to the failure (e.g. the plant's state diverged):
             # what was published up to then against what the bag holds
@@ -530,7 +592,8 @@ def ros_run(scenario, deploy: str, workdir: pathlib.Path, record: bool = True, v
     d = {**base, "available": True, "plant_fault": plant_fault, "sim_s": scenario.duration, "wall_s": res["wall_s"],
          "real_time_factor": scenario.duration / res["wall_s"], "loop_wall_s": loop,
          "loop_real_time_factor": (scenario.duration / loop) if loop else None,
-         "processes": sampler.summary(t_start, t_end, rss_warmup_s)}
+         "processes": sampler.summary(t_start, t_end, rss_warmup_s),
+         "machine_window": sampler.machine(t_start, t_end)}
     published = d["published"] = _published(logs)
     stats = {}
     for _, st in _log_lines(logs, "EXECUTOR_STATS"):
@@ -685,6 +748,7 @@ def median_run(runs: list[dict]) -> dict:
     ranked = sorted(runs, key=lambda r: (_lock_rtf(r) is not None, _lock_rtf(r) or 0.0))
     out = dict(ranked[(len(ranked) - 1) // 2])
     out["repeats"] = [_lock_rtf(r) for r in runs]
+    out["repeats_machine"] = [r.get("machine_window") for r in runs]
     return out
 
 
@@ -735,6 +799,13 @@ def _f(x, fmt="{:.2f}") -> str:
 def _proc_cells(run: dict) -> str:
     ps = run.get("processes") or {}
     return ", ".join(f"{n} {p['cpu_cores']:.2f}" for n, p in sorted(ps.items())) or "n/a"
+
+
+def _machine_cell(m: dict | None) -> str:
+    if not m:
+        return "machine n/a"
+    return (f"machine busy {m['busy_cores']:.2f} cores, steal {m['steal_pct']:.1f} %, CPU pressure "
+            f"{_f(m.get('cpu_pressure_pct'), '{:.0f}')} %")
 
 
 def _realtime_md(r: dict[str, Any], key: str, label: str) -> list[str]:
@@ -846,7 +917,15 @@ def markdown(r: dict[str, Any]) -> str:
             for v in vs:
                 run = lock[v].get(d, {}).get("record")
                 if run and run.get("available"):
-                    lines.append(f"- {d}, `{v}`: {_proc_cells(run)}")
+                    lines.append(f"- {d}, `{v}`: {_proc_cells(run)}; {_machine_cell(run.get('machine_window'))}")
+        reps = [(d, rec, v, lock[v][d][rec]) for d in DEPLOY_ORDER for rec in ("record", "no_record") for v in vs
+                if len(lock[v].get(d, {}).get(rec, {}).get("repeats") or ()) > 1]
+        if reps:
+            lines += ["", "Each run of the repeated cases, in order (loop factor; the machine during its loop):", ""]
+            for d, rec, v, run in reps:
+                ms = run.get("repeats_machine") or [None] * len(run["repeats"])
+                lines.append(f"- {d}, recorder {'on' if rec == 'record' else 'off'}, `{v}`: " + "; ".join(
+                    f"{_f(x)}x ({_machine_cell(m).removeprefix('machine ')})" for x, m in zip(run["repeats"], ms)))
         lines.append("")
         hop_runs = [(v, lock[v].get("aircraft", {}).get("record")) for v in vs]
         hop_runs = [(v, x) for v, x in hop_runs if x and x.get("hops_us")]

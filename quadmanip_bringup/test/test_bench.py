@@ -3,6 +3,7 @@ the lockstep tests; here it is faked)."""
 from __future__ import annotations
 
 import json
+import os
 import math
 
 from quadmanip_bringup import bench
@@ -184,3 +185,47 @@ def test_median_run_of_repeated_lockstep_runs():
     assert m["n"] == 0 and m["repeats"] == [1.5, None, 2.6, 1.7]
     assert median_run([runs[1]]) is runs[1] and "repeats" not in runs[1]
     assert median_run([failed, failed])["available"] is False
+
+
+def test_machine_window_from_proc_stat_and_psi():
+    from quadmanip_bringup.bench import machine_window, parse_proc_stat, parse_psi_some
+    stat = ("cpu  100 5 20 800 10 1 2 12 0 0\ncpu0 50 0 10 400 5 0 1 6 0 0\nintr 1 2 3\n")
+    assert parse_proc_stat(stat) == (950, 810, 12)
+    assert parse_proc_stat("cpu  1 2 3 4\n") == (10, 4, 0)       # an old kernel: no steal column
+    psi = "some avg10=0.03 avg60=0.46 avg300=0.99 total=9381890\nfull avg10=0.00 avg60=0.00 avg300=0.00 total=0\n"
+    assert parse_psi_some(psi) == 9381890
+    for bad in ("intr 1 2\n", ""):
+        try:
+            parse_proc_stat(bad)
+        except ValueError:
+            pass
+        else:
+            raise AssertionError(f"parsed {bad!r}")
+    try:
+        parse_psi_some("full total=3\n")
+    except ValueError:
+        pass
+    else:
+        raise AssertionError("parsed a PSI text without 'some'")
+    # 2 s on a 100 Hz clock, 2 CPUs = 400 jiffies: 100 idle, 60 stolen -> 240 busy = 1.2 cores;
+    # a runnable task waited 0.5 s of the 2 s
+    a = (10.0, 1000, 500, 40, 1_000_000)
+    b = (12.0, 1400, 600, 100, 1_500_000)
+    m = machine_window(a, b, 100)
+    assert math.isclose(m["busy_cores"], 1.2) and math.isclose(m["steal_pct"], 15.0)
+    assert math.isclose(m["cpu_pressure_pct"], 25.0) and m["wall_s"] == 2.0
+    assert machine_window(a[:4] + (None,), b, 100)["cpu_pressure_pct"] is None
+
+
+def test_proc_sampler_machine_window_on_this_machine():
+    import subprocess
+    import sys
+    from quadmanip_bringup.bench import ProcSampler
+    busy = "import time\nt = time.perf_counter() + 0.4\nwhile time.perf_counter() < t: pass\n"
+    with ProcSampler(0.05) as s:
+        subprocess.run([sys.executable, "-c", busy], check=True)     # one busy core for the window
+    m = s.machine(None, None)
+    assert m is not None and len(s.machine_samples) >= 3
+    assert 0.5 <= m["busy_cores"] <= (os.cpu_count() or 1) + 0.1
+    assert 0.0 <= m["steal_pct"] <= 100.0
+    assert s.machine(0.0, 1.0) is None          # no sample in that window
