@@ -279,13 +279,14 @@ def machine_sample() -> tuple[float, int, int, int, int | None] | None:
 
 
 def machine_window(a, b, hz: int) -> dict[str, float | None]:
-    """What the whole machine did between two ``machine_sample`` s: ``busy_cores`` (CPU seconds used
-    per wall second, every process), ``steal_pct`` (share of CPU time the hypervisor gave elsewhere),
-    ``cpu_pressure_pct`` (share of wall time in which a runnable task waited for a CPU)."""
+    """What the whole machine did between two ``machine_sample`` s: ``steal_pct`` (share of CPU time
+    the hypervisor gave elsewhere), ``cpu_pressure_pct`` (share of wall time in which a runnable task
+    waited for a CPU: PSI, measured in time). Not the machine's busy time: /proc/stat samples it at
+    the scheduler tick, which a 1 kHz timer loop is aligned with (it read 0.3 and 2.0 cores for two
+    realtime runs whose processes used 0.8)."""
     dt = max(b[0] - a[0], 1e-9)
     dtotal = max(b[1] - a[1], 1)
-    out = {"wall_s": dt, "busy_cores": (dtotal - (b[2] - a[2]) - (b[3] - a[3])) / hz / dt,
-           "steal_pct": 100.0 * (b[3] - a[3]) / dtotal, "cpu_pressure_pct": None}
+    out = {"wall_s": dt, "steal_pct": 100.0 * (b[3] - a[3]) / dtotal, "cpu_pressure_pct": None}
     if a[4] is not None and b[4] is not None:
         out["cpu_pressure_pct"] = 100.0 * (b[4] - a[4]) / 1e6 / dt
     return out
@@ -410,6 +411,9 @@ VARIANTS = {
     "lean_local_nolink": _variant("lean", _S, True, QUADMANIP_LINKS="0"),
     "lean_local_split": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split"),
     "lean_local_split_spin": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split", QUADMANIP_SPIN_US="1000"),
+    # the plant and controller processes in SCHED_FIFO (quadmanip_bringup.runner.rt_priority; needs root)
+    "lean_local_fifo": _variant("lean", _S, True, QUADMANIP_RT_PRIORITY="50"),
+    "lean_local_split_fifo": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split", QUADMANIP_RT_PRIORITY="50"),
 }
 BASELINE = "baseline"
 DEFAULT_VARIANTS = ("baseline", "events", "lean_sync", "lean_local", "lean_local_nolink", "lean_local_dds")
@@ -804,7 +808,7 @@ def _proc_cells(run: dict) -> str:
 def _machine_cell(m: dict | None) -> str:
     if not m:
         return "machine n/a"
-    return (f"machine busy {m['busy_cores']:.2f} cores, steal {m['steal_pct']:.1f} %, CPU pressure "
+    return (f"machine steal {m['steal_pct']:.1f} %, CPU pressure "
             f"{_f(m.get('cpu_pressure_pct'), '{:.0f}')} %")
 
 

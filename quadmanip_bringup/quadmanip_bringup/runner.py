@@ -155,8 +155,79 @@ def cpu_plan(mode: str | None = None) -> dict[str, set] | None:
     return {"plant": {cpus[0]}, "recorder": rec, "controllers": set(cpus[1:])}
 
 
+ENV_RT_PRIORITY = "QUADMANIP_RT_PRIORITY"
+#: the SCHED_FIFO priority ``auto`` takes (ros2_control's controller manager asks for 50 too)
+AUTO_RT_PRIORITY = 50
+
+
+def rt_priority(clock: str = "lockstep", value: str | None = None) -> tuple[int | None, bool]:
+    """``QUADMANIP_RT_PRIORITY`` -> (SCHED_FIFO priority for the loop's node processes or None,
+    whether it is required). ``auto`` (default): :data:`AUTO_RT_PRIORITY` in realtime where the
+    machine allows it (else the normal class, with a notice), none in lockstep; ``off``: none; a
+    number 1-98: that priority, and a run fails at once with a clear error where it is not allowed
+    (``check_rt_priority``). The plant and the controllers get it; the recorder stays in the normal
+    class, below them; their threads (Fast DDS's too) inherit it. Needs root, CAP_SYS_NICE or an
+    RLIMIT_RTPRIO that allows it. The kernel's RT throttling (``sched_rt_runtime_us``) keeps a share
+    of each CPU for the rest of the machine. Why: docs/performance.md, "Session 14"."""
+    v = (os.environ.get(ENV_RT_PRIORITY, "auto") if value is None else value).strip() or "auto"
+    if v == "off":
+        return None, False
+    if v == "auto":
+        return (AUTO_RT_PRIORITY if clock == "realtime" else None), False
+    try:
+        prio = int(v)
+    except ValueError:
+        prio = 0
+    if not 1 <= prio <= 98 or str(prio) != v:
+        raise RunError(f"{ENV_RT_PRIORITY}={v!r}: must be 'auto', 'off' or a SCHED_FIFO priority 1-98")
+    return prio, True
+
+
+def rt_refusal(prio: int) -> str | None:
+    """Why this machine does not let a child of this process take SCHED_FIFO ``prio`` (tried in a
+    short-lived child), or None if it does."""
+    code = ("import os, sys\ntry:\n    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(sys.argv[1])))\n"
+            "except OSError as e:\n    print(e)\n    sys.exit(3)\n")
+    r = subprocess.run([sys.executable, "-c", code, str(prio)], capture_output=True, text=True, timeout=30)
+    return None if r.returncode == 0 else ((r.stdout or r.stderr).strip() or f"exit code {r.returncode}")
+
+
+def check_rt_priority(prio: int) -> None:
+    """RunError if SCHED_FIFO ``prio`` is not allowed here, saying why and what to do."""
+    why = rt_refusal(prio)
+    if why is not None:
+        raise RunError(f"{ENV_RT_PRIORITY}={prio}: SCHED_FIFO is not permitted here ({why}); "
+                       "it needs root, CAP_SYS_NICE or an RLIMIT_RTPRIO of at least that priority; "
+                       f"unset {ENV_RT_PRIORITY} or set it to 'off'")
+
+
+_POLICIES = {getattr(os, n): n for n in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH", "SCHED_IDLE")
+             if hasattr(os, n)}
+
+
+def scheduling_of(pid: int) -> dict | None:
+    """The scheduling of every thread of process ``pid``: {"policy": {name: threads}, "priority":
+    {priority: threads}, "threads": n}; None if the process is gone."""
+    try:
+        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except OSError:
+        return None
+    policy: dict[str, int] = {}
+    prio: dict[int, int] = {}
+    for tid in tids:
+        try:
+            pol = os.sched_getscheduler(tid)
+            pr = os.sched_getparam(tid).sched_priority
+        except OSError:         # the thread ended meanwhile
+            continue
+        name = _POLICIES.get(pol, str(pol))
+        policy[name] = policy.get(name, 0) + 1
+        prio[pr] = prio.get(pr, 0) + 1
+    return {"policy": policy, "priority": prio, "threads": sum(policy.values())}
+
+
 def _start(name: str, cmd: list[str], env: dict, logdir: pathlib.Path, nice: int = 0,
-           cpus: set | None = None, pass_fds: tuple = ()) -> Proc:
+           cpus: set | None = None, pass_fds: tuple = (), fifo: int | None = None) -> Proc:
     log = logdir / f"{name}.log"
     f = open(log, "w")
     wrap = os.environ.get(f"QUADMANIP_WRAP_{name.upper()}", "") if name.isidentifier() else ""
@@ -169,8 +240,10 @@ def _start(name: str, cmd: list[str], env: dict, logdir: pathlib.Path, nice: int
             os.nice(nice)
         if cpus:
             os.sched_setaffinity(0, cpus)
+        if fifo:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
     p = subprocess.Popen(cmd, env=env, stdout=f, stderr=subprocess.STDOUT, start_new_session=True,
-                         preexec_fn=pre if (nice or cpus) else None, pass_fds=pass_fds)
+                         preexec_fn=pre if (nice or cpus or fifo) else None, pass_fds=pass_fds)
     return Proc(name, p, log)
 
 
@@ -266,6 +339,19 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
     procs: list[Proc] = []
     rec_proc: Proc | None = None       # the process that records: the recorder's own, or its host's
     plan = cpu_plan() or {}
+    fifo, required = rt_priority(clock)
+    rt_note = None
+    if fifo is not None:
+        if required:
+            check_rt_priority(fifo)
+        else:
+            why = rt_refusal(fifo)
+            if why is not None:     # auto: the normal class, said once
+                rt_note = (f"the node processes run in the normal scheduling class: SCHED_FIFO {fifo} is "
+                           f"not permitted here ({why}); realtime misses more ticks that way "
+                           "(docs/performance.md, \"Session 14\")")
+                print(f"quadmanip run: note: {rt_note}", file=sys.stderr, flush=True)
+                fifo = None
     t_start = time.monotonic()
     pipes: list[tuple[int, int]] = []      # the record tap: (read fd, write fd) per node process
     mine: set[int] = set()                 # those of its fds this process still has open
@@ -357,7 +443,7 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
                 p_env = {**p_env, **link_env[base]}
                 fds = (*fds, *link_fds[base])
             p = _start(name, cmd, p_env, logdir, cpus=plan.get("plant" if "plant" in group else "controllers"),
-                       pass_fds=fds)
+                       pass_fds=fds, fifo=fifo)
             if tap:
                 close_fd(pipes[i][1])
             for fd in link_fds.get(base, ()):
@@ -389,6 +475,9 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
         if code is not None and code != 0:
             raise RunError(f"plant exited with code {code}:\n{_tail(plant_proc.log)}")
         wall = time.monotonic() - t_start
+        # how each process ran (QUADMANIP_RT_PRIORITY): every thread's scheduling, at the scenario's end
+        watched = procs if rec_proc is None or any(rec_proc is p for p in procs) else [*procs, rec_proc]
+        scheduling = {p.name: scheduling_of(p.popen.pid) for p in watched}
         summary = {}
         if record and tap:
             # the tap: the node processes first; each ends its pipe, and the recorder reads to the ends
@@ -424,7 +513,8 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
         # the plant ran to the end but under its command failsafe: the bag is complete, the run failed
         result = {"wall_s": wall, "recorder": summary, "domain_id": lease.domain_id, "bag": str(out),
                   "recorder_host": "+".join(DEPLOYMENTS[deploy][host]) if host is not None else None,
-                  "killed": killed, "recorder_reserved": reserved if record else None}
+                  "killed": killed, "recorder_reserved": reserved if record else None,
+                  "rt_priority": fifo, "rt_note": rt_note, "scheduling": scheduling}
         faults = [ln for ln in plant_proc.log.read_text(errors="replace").splitlines() if ln.startswith("PLANT_FAULT ")]
         if faults:
             raise PlantFault(f"the plant reported a fault: {faults[-1][len('PLANT_FAULT '):]}; bag kept in {out}",

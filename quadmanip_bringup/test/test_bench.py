@@ -207,12 +207,11 @@ def test_machine_window_from_proc_stat_and_psi():
         pass
     else:
         raise AssertionError("parsed a PSI text without 'some'")
-    # 2 s on a 100 Hz clock, 2 CPUs = 400 jiffies: 100 idle, 60 stolen -> 240 busy = 1.2 cores;
-    # a runnable task waited 0.5 s of the 2 s
+    # 2 s on a 100 Hz clock, 2 CPUs = 400 jiffies, 60 of them stolen; a runnable task waited 0.5 s
     a = (10.0, 1000, 500, 40, 1_000_000)
     b = (12.0, 1400, 600, 100, 1_500_000)
     m = machine_window(a, b, 100)
-    assert math.isclose(m["busy_cores"], 1.2) and math.isclose(m["steal_pct"], 15.0)
+    assert math.isclose(m["steal_pct"], 15.0)
     assert math.isclose(m["cpu_pressure_pct"], 25.0) and m["wall_s"] == 2.0
     assert machine_window(a[:4] + (None,), b, 100)["cpu_pressure_pct"] is None
 
@@ -226,6 +225,6 @@ def test_proc_sampler_machine_window_on_this_machine():
         subprocess.run([sys.executable, "-c", busy], check=True)     # one busy core for the window
     m = s.machine(None, None)
     assert m is not None and len(s.machine_samples) >= 3
-    assert 0.5 <= m["busy_cores"] <= (os.cpu_count() or 1) + 0.1
     assert 0.0 <= m["steal_pct"] <= 100.0
+    assert m["cpu_pressure_pct"] is None or 0.0 <= m["cpu_pressure_pct"] <= 100.0 * (os.cpu_count() or 1)
     assert s.machine(0.0, 1.0) is None          # no sample in that window

@@ -1,0 +1,105 @@
+"""``QUADMANIP_RT_PRIORITY``: the loop's node processes in SCHED_FIFO (quadmanip_bringup.runner).
+The values it takes, the clear error where the machine does not allow it, and, in a real run, that
+every thread of the plant and of the flight computer runs SCHED_FIFO at that priority (Fast DDS's
+threads inherit it) while the recorder stays in the normal class."""
+from __future__ import annotations
+
+import subprocess
+
+import pytest
+
+from quadmanip_bringup import runner
+from quadmanip_bringup.runner import RunError, check_rt_priority, rt_priority, rt_refusal, run_ros, scheduling_of
+from quadmanip_bringup.scenario import load
+
+
+def test_values():
+    assert rt_priority("lockstep", "off") == (None, False) and rt_priority("realtime", "off") == (None, False)
+    # auto (also empty): SCHED_FIFO in realtime where allowed, none in lockstep
+    for v in ("auto", "", " auto "):
+        assert rt_priority("realtime", v) == (50, False) and rt_priority("lockstep", v) == (None, False)
+    assert rt_priority("lockstep", "50") == (50, True) and rt_priority("realtime", "1") == (1, True)
+    assert rt_priority("realtime", "98") == (98, True)
+    for bad in ("0", "99", "-3", "high", "5.5", "050"):
+        with pytest.raises(RunError, match="QUADMANIP_RT_PRIORITY"):
+            rt_priority("realtime", bad)
+
+
+def test_env_default_is_auto(monkeypatch):
+    monkeypatch.delenv("QUADMANIP_RT_PRIORITY", raising=False)
+    assert rt_priority("realtime") == (50, False) and rt_priority("lockstep") == (None, False)
+    monkeypatch.setenv("QUADMANIP_RT_PRIORITY", "40")
+    assert rt_priority("lockstep") == (40, True)
+
+
+def _refused(*a, **kw):
+    return subprocess.CompletedProcess(a, 3, stdout="[Errno 1] Operation not permitted\n", stderr="")
+
+
+def test_refused_says_why(monkeypatch):
+    monkeypatch.setattr(runner.subprocess, "run", _refused)
+    with pytest.raises(RunError, match=r"SCHED_FIFO is not permitted here \(\[Errno 1\] Operation not permitted\).*"
+                                       r"CAP_SYS_NICE.*'off'"):
+        check_rt_priority(50)
+    assert rt_refusal(50) == "[Errno 1] Operation not permitted"
+
+
+@pytest.mark.ros
+def test_auto_where_refused_runs_in_the_normal_class_and_says_so(tmp_path, monkeypatch, capfd):
+    real_run = subprocess.run
+
+    def run(cmd, *a, **kw):        # only the runner's probe is refused; the processes start as usual
+        if isinstance(cmd, list) and "os.SCHED_FIFO" in " ".join(map(str, cmd)):
+            return _refused(cmd)
+        return real_run(cmd, *a, **kw)
+    monkeypatch.setattr(runner.subprocess, "run", run)
+    monkeypatch.delenv("QUADMANIP_RT_PRIORITY", raising=False)
+    res = run_ros(load("paper", ["duration=0.3"]), tmp_path / "bag", deploy="aircraft", clock="realtime",
+                  record=False)
+    assert res["rt_priority"] is None and "not permitted here" in res["rt_note"]
+    assert "note: the node processes run in the normal scheduling class" in capfd.readouterr().err
+    assert all("SCHED_FIFO" not in s["policy"] for s in res["scheduling"].values()), res["scheduling"]
+
+
+def test_scheduling_of_this_process_and_a_gone_one():
+    import os
+    me = scheduling_of(os.getpid())
+    assert me["threads"] >= 1 and sum(me["policy"].values()) == me["threads"]
+    assert scheduling_of(2 ** 22 + 12345) is None
+
+
+def _fifo_allowed() -> bool:
+    try:
+        check_rt_priority(50)
+    except RunError:
+        return False
+    return True
+
+
+@pytest.mark.ros
+def test_a_run_with_the_loop_in_sched_fifo(tmp_path, monkeypatch):
+    if not _fifo_allowed():
+        pytest.skip("SCHED_FIFO is not permitted on this machine (needs root or CAP_SYS_NICE)")
+    monkeypatch.setenv("QUADMANIP_RT_PRIORITY", "50")
+    res = run_ros(load("paper", ["duration=0.5"]), tmp_path / "bag", deploy="aircraft")
+    assert res["rt_priority"] == 50
+    sched = res["scheduling"]
+    ctrl = "impedance+dob+ftrls+reference"
+    assert set(sched) == {"plant", ctrl, "recorder"}, sched
+    for name in ("plant", ctrl):
+        s = sched[name]
+        assert s["threads"] > 1, s                       # rclpy and Fast DDS threads are there too
+        assert s["policy"] == {"SCHED_FIFO": s["threads"]} and s["priority"] == {50: s["threads"]}, (name, s)
+    assert "SCHED_FIFO" not in sched["recorder"]["policy"], sched["recorder"]
+    # the default (auto): SCHED_FIFO in realtime, the normal class in lockstep; off: never
+    monkeypatch.delenv("QUADMANIP_RT_PRIORITY")
+    for clock, want in (("realtime", 50), ("lockstep", None)):
+        res = run_ros(load("paper", ["duration=0.3"]), tmp_path / f"auto-{clock}", deploy="aircraft",
+                      clock=clock, record=False)
+        assert res["rt_priority"] == want and res["rt_note"] is None
+        assert res["scheduling"]["plant"]["policy"] == ({"SCHED_FIFO": res["scheduling"]["plant"]["threads"]}
+                                                        if want else {"SCHED_OTHER": res["scheduling"]["plant"]["threads"]})
+    monkeypatch.setenv("QUADMANIP_RT_PRIORITY", "off")
+    res = run_ros(load("paper", ["duration=0.3"]), tmp_path / "off", deploy="aircraft", clock="realtime", record=False)
+    assert res["rt_priority"] is None
+    assert all("SCHED_FIFO" not in s["policy"] for s in res["scheduling"].values()), res["scheduling"]
