@@ -380,8 +380,10 @@ DEFERRED_HOPS_NOTE = ("With local delivery (`lean_local`) the DDS publish of a t
 _A, _S = "ASYNCHRONOUS", "SYNCHRONOUS"
 _VARIANT_BASE_KEYS = ("QUADMANIP_EXECUTOR", "RMW_FASTRTPS_PUBLICATION_MODE", "QUADMANIP_LOCAL_DELIVERY")
 VARIANTS = {
-    # plain rclpy: its default executor and publication, the recorder a DDS subscriber like any other
-    "baseline": _variant("single", _A, False, QUADMANIP_RECORDER_TAP="0"),
+    # plain rclpy: its default executor and publication, the recorder a DDS subscriber like any other,
+    # the normal scheduling class (every other variant has the runner's default, QUADMANIP_RT_PRIORITY
+    # auto: SCHED_FIFO in realtime where allowed)
+    "baseline": _variant("single", _A, False, QUADMANIP_RECORDER_TAP="0", QUADMANIP_RT_PRIORITY="off"),
     "events": _variant("events", _A, False),
     "lean": _variant("lean", _A, False),
     "lean_sync": _variant("lean", _S, False),
@@ -413,11 +415,12 @@ VARIANTS = {
     "lean_local_split_spin": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split", QUADMANIP_SPIN_US="1000"),
     # the plant and controller processes in SCHED_FIFO (quadmanip_bringup.runner.rt_priority; needs root)
     "lean_local_fifo": _variant("lean", _S, True, QUADMANIP_RT_PRIORITY="50"),
+    "lean_local_nofifo": _variant("lean", _S, True, QUADMANIP_RT_PRIORITY="off"),
     "lean_local_split_fifo": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split", QUADMANIP_RT_PRIORITY="50"),
 }
 BASELINE = "baseline"
 DEFAULT_VARIANTS = ("baseline", "events", "lean_sync", "lean_local", "lean_local_nolink", "lean_local_dds")
-REALTIME_VARIANTS = ("baseline", "lean_local", "lean_local_nolink", "lean_local_dds")
+REALTIME_VARIANTS = ("baseline", "lean_local", "lean_local_nofifo", "lean_local_nolink", "lean_local_dds")
 SOAK_VARIANT = "lean_local"
 # loop hops: (name, from topic, to topic, tick offset of 'to' relative to 'from')
 HOPS = (("impedance: measurement -> joint_accel_cmd", "/quadmanip/sim/measurement",

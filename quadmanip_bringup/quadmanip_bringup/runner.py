@@ -18,6 +18,7 @@ import time
 from dataclasses import dataclass
 
 from quadmanip_ros import topics as T
+from quadmanip_ros.rtsched import ENV_LOOP_FIFO
 
 from .ddsprofile import PROFILES_ENV, reader_reservation_xml, user_profiles_file
 from .isolation import acquire_domain
@@ -165,8 +166,9 @@ def rt_priority(clock: str = "lockstep", value: str | None = None) -> tuple[int 
     whether it is required). ``auto`` (default): :data:`AUTO_RT_PRIORITY` in realtime where the
     machine allows it (else the normal class, with a notice), none in lockstep; ``off``: none; a
     number 1-98: that priority, and a run fails at once with a clear error where it is not allowed
-    (``check_rt_priority``). The plant and the controllers get it; the recorder stays in the normal
-    class, below them; their threads (Fast DDS's too) inherit it. Needs root, CAP_SYS_NICE or an
+    (``check_rt_priority``). The plant and the controllers take it as their loops start (every
+    thread they have then, Fast DDS's too: ``quadmanip_ros.rtsched``, which says why not at exec);
+    the recorder stays in the normal class, below them. Needs root, CAP_SYS_NICE or an
     RLIMIT_RTPRIO that allows it. The kernel's RT throttling (``sched_rt_runtime_us``) keeps a share
     of each CPU for the rest of the machine. Why: docs/performance.md, "Session 14"."""
     v = (os.environ.get(ENV_RT_PRIORITY, "auto") if value is None else value).strip() or "auto"
@@ -227,7 +229,7 @@ def scheduling_of(pid: int) -> dict | None:
 
 
 def _start(name: str, cmd: list[str], env: dict, logdir: pathlib.Path, nice: int = 0,
-           cpus: set | None = None, pass_fds: tuple = (), fifo: int | None = None) -> Proc:
+           cpus: set | None = None, pass_fds: tuple = ()) -> Proc:
     log = logdir / f"{name}.log"
     f = open(log, "w")
     wrap = os.environ.get(f"QUADMANIP_WRAP_{name.upper()}", "") if name.isidentifier() else ""
@@ -240,10 +242,8 @@ def _start(name: str, cmd: list[str], env: dict, logdir: pathlib.Path, nice: int
             os.nice(nice)
         if cpus:
             os.sched_setaffinity(0, cpus)
-        if fifo:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
     p = subprocess.Popen(cmd, env=env, stdout=f, stderr=subprocess.STDOUT, start_new_session=True,
-                         preexec_fn=pre if (nice or cpus or fifo) else None, pass_fds=pass_fds)
+                         preexec_fn=pre if (nice or cpus) else None, pass_fds=pass_fds)
     return Proc(name, p, log)
 
 
@@ -322,6 +322,7 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
     params_path = scen_path = None
     lease = acquire_domain()
     env = lease.env()
+    env.pop(ENV_LOOP_FIFO, None)        # only what this run asks for (below)
     env.setdefault("PYTHONUNBUFFERED", "1")
     if clock == "lockstep":
         # lockstep waits for every hop: Fast DDS's synchronous publication sends in the caller instead of
@@ -442,8 +443,10 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
             if base in link_env:
                 p_env = {**p_env, **link_env[base]}
                 fds = (*fds, *link_fds[base])
+            if fifo is not None:     # taken by the process as its loop starts (quadmanip_ros.rtsched)
+                p_env = {**p_env, ENV_LOOP_FIFO: str(fifo)}
             p = _start(name, cmd, p_env, logdir, cpus=plan.get("plant" if "plant" in group else "controllers"),
-                       pass_fds=fds, fifo=fifo)
+                       pass_fds=fds)
             if tap:
                 close_fd(pipes[i][1])
             for fd in link_fds.get(base, ()):

@@ -4,6 +4,7 @@ every thread of the plant and of the flight computer runs SCHED_FIFO at that pri
 threads inherit it) while the recorder stays in the normal class."""
 from __future__ import annotations
 
+import json
 import subprocess
 
 import pytest
@@ -91,6 +92,12 @@ def test_a_run_with_the_loop_in_sched_fifo(tmp_path, monkeypatch):
         assert s["threads"] > 1, s                       # rclpy and Fast DDS threads are there too
         assert s["policy"] == {"SCHED_FIFO": s["threads"]} and s["priority"] == {50: s["threads"]}, (name, s)
     assert "SCHED_FIFO" not in sched["recorder"]["policy"], sched["recorder"]
+    for name in ("plant", ctrl):        # switched as its loop started, every thread it had then
+        line = [ln for ln in (tmp_path / "bag" / "logs" / f"{name}.log").read_text().splitlines()
+                if ln.startswith("SCHED ")]
+        assert len(line) == 1, line
+        got = json.loads(line[0][len("SCHED "):])
+        assert got["priority"] == 50 and got["set"] == got["threads"] > 1 and not got["failed"], got
     # the default (auto): SCHED_FIFO in realtime, the normal class in lockstep; off: never
     monkeypatch.delenv("QUADMANIP_RT_PRIORITY")
     for clock, want in (("realtime", 50), ("lockstep", None)):

@@ -43,6 +43,7 @@ from rclpy.task import Future
 
 from .link import Links
 from .localbus import BACKGROUND_ATTR, LATEST_ONLY_ATTR, LocalBus, eligible_sub, type_name
+from .rtsched import enter_fifo, loop_fifo_from_env
 from .tap import RecordTap
 
 
@@ -220,6 +221,13 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
         if links is not None:
             links.handshake(*loop_topics(nodes, subscribe=lean_local))
             links.wrap_nodes(nodes)
+        fifo = loop_fifo_from_env()     # the runner's QUADMANIP_RT_PRIORITY, taken as the loop starts
+        if fifo is not None:
+            if own:             # a hosted recorder's thread would go with it: it stays below the loop
+                print("SCHED " + json.dumps({"priority": None, "skipped": "a node with its own loop (hosted "
+                                             "recorder) is in this process"}), flush=True)
+            else:
+                print("SCHED " + json.dumps(enter_fifo(fifo)), flush=True)
         if executor == "lean":
             loop = LeanLoop(ex, links=links if lean_local else None)
             spin_once = loop.spin_once
