@@ -7,11 +7,11 @@ the machine delays the measurement's answer past the next tick. With the loop in
 recorder (normal class) runs in the loop's idle time.
 
 When: once the process is about to spin its loop, not at exec. At start-up every process loads its
-numba kernels and Fast DDS discovers the graph; with five processes on two CPUs in SCHED_FIFO at
-exec (no time slices among equals) two of them held the CPUs for minutes while loading the kernels
-and the others, whose DDS threads they needed, could not run. So the switch is made here, for every
-thread the process has then (its Fast DDS threads included); threads made later inherit it from
-their creator.
+numba kernels and Fast DDS discovers the graph. With five processes on two CPUs in SCHED_FIFO from
+exec (no time slices among equals), two of them sat at ~95 % CPU each for minutes inside numba's
+cache load while the others waited (why the load took that long was not pinned down). So the
+switch is made here, for every thread the process has then (its Fast DDS threads included);
+threads made later inherit it from their creator.
 
 This module imports no rclpy.
 """
