@@ -419,7 +419,7 @@ VARIANTS = {
     "lean_local_split_fifo": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split", QUADMANIP_RT_PRIORITY="50"),
 }
 BASELINE = "baseline"
-DEFAULT_VARIANTS = ("baseline", "events", "lean_sync", "lean_local", "lean_local_nolink", "lean_local_dds")
+DEFAULT_VARIANTS = ("baseline", "events", "lean_sync", "lean_local", "lean_local_fifo", "lean_local_nolink", "lean_local_dds")
 REALTIME_VARIANTS = ("baseline", "lean_local", "lean_local_nofifo", "lean_local_nolink", "lean_local_dds")
 SOAK_VARIANT = "lean_local"
 # loop hops: (name, from topic, to topic, tick offset of 'to' relative to 'from')

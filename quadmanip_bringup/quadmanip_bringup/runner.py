@@ -18,7 +18,7 @@ import time
 from dataclasses import dataclass
 
 from quadmanip_ros import topics as T
-from quadmanip_ros.rtsched import ENV_LOOP_FIFO
+from quadmanip_ros.rtsched import ENV_LOOP_FIFO, parse_priority
 
 from .ddsprofile import PROFILES_ENV, reader_reservation_xml, user_profiles_file
 from .isolation import acquire_domain
@@ -176,11 +176,8 @@ def rt_priority(clock: str = "lockstep", value: str | None = None) -> tuple[int 
         return None, False
     if v == "auto":
         return (AUTO_RT_PRIORITY if clock == "realtime" else None), False
-    try:
-        prio = int(v)
-    except ValueError:
-        prio = 0
-    if not 1 <= prio <= 98 or str(prio) != v:
+    prio = parse_priority(v)
+    if prio is None:
         raise RunError(f"{ENV_RT_PRIORITY}={v!r}: must be 'auto', 'off' or a SCHED_FIFO priority 1-98")
     return prio, True
 

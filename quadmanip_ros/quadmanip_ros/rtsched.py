@@ -26,16 +26,23 @@ class RtSchedError(ValueError):
     """A ``QUADMANIP_LOOP_FIFO`` value that is not a priority 1-98."""
 
 
+def parse_priority(text: str) -> int | None:
+    """A SCHED_FIFO priority written as a plain integer 1-98 (99 is left to the kernel's own
+    threads), or None if ``text`` is not one."""
+    try:
+        prio = int(text)
+    except ValueError:
+        return None
+    return prio if 1 <= prio <= 98 and str(prio) == text else None
+
+
 def loop_fifo_from_env(env=None) -> int | None:
     """The SCHED_FIFO priority the runner asked this process's loop to take, or None."""
     v = (os.environ if env is None else env).get(ENV_LOOP_FIFO, "").strip()
     if not v:
         return None
-    try:
-        prio = int(v)
-    except ValueError:
-        prio = 0
-    if not 1 <= prio <= 98 or str(prio) != v:
+    prio = parse_priority(v)
+    if prio is None:
         raise RtSchedError(f"{ENV_LOOP_FIFO}={v!r}: must be a SCHED_FIFO priority 1-98")
     return prio
 
@@ -59,4 +66,4 @@ def enter_fifo(prio: int, pid: int | None = None) -> dict:
     return {"priority": prio, "threads": done + len(failed), "set": done, "failed": failed}
 
 
-__all__ = ["ENV_LOOP_FIFO", "RtSchedError", "enter_fifo", "loop_fifo_from_env"]
+__all__ = ["ENV_LOOP_FIFO", "RtSchedError", "enter_fifo", "loop_fifo_from_env", "parse_priority"]
