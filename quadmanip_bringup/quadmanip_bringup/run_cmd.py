@@ -148,7 +148,12 @@ def _run(args) -> int:
         print("", file=sys.stderr)
         info = {"engine": "ros", "deploy": args.deploy, "clock": args.clock, "wall_s": res["wall_s"],
                 "real_time_factor": scenario.duration / res["wall_s"], "recorder": res["recorder"],
-                "domain_id": res["domain_id"], "killed": res["killed"]}
+                "domain_id": res["domain_id"], "killed": res["killed"],
+                # the loop processes' scheduling (QUADMANIP_RT_PRIORITY) and, where auto fell back, why
+                "rt_priority": res.get("rt_priority"), "rt_note": res.get("rt_note")}
+        if res.get("rt_priority"):
+            print(f"quadmanip run: the plant and controller loops ran in SCHED_FIFO {res['rt_priority']}",
+                  file=sys.stderr)
         for k in res["killed"]:
             print(f"quadmanip run: fault injected: killed '{k['process']}' at sim {k['at_s']:.2f} s", file=sys.stderr)
     info.update(scenario=scenario.name, duration=scenario.duration, seed=scenario.seed, sets=sets)

@@ -110,3 +110,23 @@ def test_a_run_with_the_loop_in_sched_fifo(tmp_path, monkeypatch):
     res = run_ros(load("paper", ["duration=0.3"]), tmp_path / "off", deploy="aircraft", clock="realtime", record=False)
     assert res["rt_priority"] is None
     assert all("SCHED_FIFO" not in s["policy"] for s in res["scheduling"].values()), res["scheduling"]
+
+
+@pytest.mark.ros
+def test_quadmanip_run_says_how_the_loop_ran_and_keeps_it_in_run_json(tmp_path):
+    import os
+    import sys
+    allowed = _fifo_allowed()
+    env = {k: v for k, v in os.environ.items() if k != "QUADMANIP_RT_PRIORITY"}
+    out = tmp_path / "bag"
+    r = subprocess.run([sys.executable, "-m", "quadmanip_bringup.cli", "run", "--clock", "realtime",
+                        "--duration", "0.3", "--no-report", "--out", str(out)],
+                       capture_output=True, text=True, timeout=300, env=env, start_new_session=True)
+    assert r.returncode == 0, r.stderr[-3000:]
+    info = json.loads((out / "run.json").read_text())
+    if allowed:
+        assert info["rt_priority"] == 50 and info["rt_note"] is None
+        assert "the plant and controller loops ran in SCHED_FIFO 50" in r.stderr
+    else:
+        assert info["rt_priority"] is None and "not permitted here" in info["rt_note"]
+        assert "note: the node processes run in the normal scheduling class" in r.stderr
