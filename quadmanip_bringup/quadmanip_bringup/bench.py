@@ -278,7 +278,7 @@ def machine_sample() -> tuple[float, int, int, int, int | None] | None:
     return time.time(), total, idle, steal, psi
 
 
-def machine_window(a, b, hz: int) -> dict[str, float | None]:
+def machine_window(a, b) -> dict[str, float | None]:
     """What the whole machine did between two ``machine_sample`` s: ``steal_pct`` (share of CPU time
     the hypervisor gave elsewhere), ``cpu_pressure_pct`` (share of wall time in which a runnable task
     waited for a CPU: PSI, measured in time). Not the machine's busy time: /proc/stat samples it at
@@ -340,7 +340,7 @@ class ProcSampler:
         win = [x for x in self.machine_samples if (t0 is None or x[0] >= t0) and (t1 is None or x[0] <= t1)]
         if len(win) < 2:
             return None
-        return machine_window(win[0], win[-1], self._hz)
+        return machine_window(win[0], win[-1])
 
     def summary(self, t0: float | None, t1: float | None, warmup_s: float = 0.0) -> dict[str, Any]:
         """Per process, over the wall window [t0, t1] (the tick loop): ``cpu_cores`` (CPU seconds per

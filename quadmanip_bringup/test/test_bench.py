@@ -207,13 +207,13 @@ def test_machine_window_from_proc_stat_and_psi():
         pass
     else:
         raise AssertionError("parsed a PSI text without 'some'")
-    # 2 s on a 100 Hz clock, 2 CPUs = 400 jiffies, 60 of them stolen; a runnable task waited 0.5 s
+    # 400 jiffies (2 s, 2 CPUs, 100 Hz), 60 of them stolen; a runnable task waited 0.5 s of the 2 s
     a = (10.0, 1000, 500, 40, 1_000_000)
     b = (12.0, 1400, 600, 100, 1_500_000)
-    m = machine_window(a, b, 100)
+    m = machine_window(a, b)
     assert math.isclose(m["steal_pct"], 15.0)
     assert math.isclose(m["cpu_pressure_pct"], 25.0) and m["wall_s"] == 2.0
-    assert machine_window(a[:4] + (None,), b, 100)["cpu_pressure_pct"] is None
+    assert machine_window(a[:4] + (None,), b)["cpu_pressure_pct"] is None
 
 
 def test_proc_sampler_machine_window_on_this_machine():
