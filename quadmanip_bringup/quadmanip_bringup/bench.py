@@ -417,6 +417,8 @@ VARIANTS = {
     "lean_local_fifo": _variant("lean", _S, True, QUADMANIP_RT_PRIORITY="50"),
     "lean_local_nofifo": _variant("lean", _S, True, QUADMANIP_RT_PRIORITY="off"),
     "lean_local_split_fifo": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split", QUADMANIP_RT_PRIORITY="50"),
+    # the input guards' numpy checks instead of their compiled kernel (quadmanip_model.compiled.guard_code)
+    "lean_local_guardpy": _variant("lean", _S, True, QUADMANIP_GUARD_KERNEL="0"),
 }
 BASELINE = "baseline"
 DEFAULT_VARIANTS = ("baseline", "events", "lean_sync", "lean_local", "lean_local_fifo", "lean_local_nolink", "lean_local_dds")

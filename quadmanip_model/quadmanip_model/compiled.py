@@ -733,3 +733,51 @@ def all_finite(a) -> bool:
     if _FINITE and type(a) is np.ndarray and a.ndim == 1 and a.dtype == np.float64:
         return _finite_1d(a)
     return bool(np.isfinite(a).all())
+
+
+@njit(cache=True)
+def _guard_1d(a, bound, lo, hi):
+    """The InputGuard verdict on one 1-D float64 array, in the order of its exact checks: 1 if any
+    element is not finite, else 2 if max |a| > bound, else 3 if one of the first len(lo) elements
+    lies outside [lo, hi], else 0 (``lo``/``hi`` empty: no box; needs len(a) >= len(lo))."""
+    peak = 0.0
+    for i in range(a.shape[0]):
+        x = a[i]
+        if not math.isfinite(x):
+            return 1
+        if abs(x) > peak:
+            peak = abs(x)
+    if peak > bound:
+        return 2
+    for i in range(lo.shape[0]):
+        if a[i] < lo[i] or a[i] > hi[i]:
+            return 3
+    return 0
+
+
+_NO_BOX = np.zeros(0)
+#: the compiled guard is on with the kernels, unless ``QUADMANIP_GUARD_KERNEL=0`` (the numpy checks,
+#: for the bench's A/B: ``lean_local_guardpy``)
+_GUARD = _FINITE and os.environ.get('QUADMANIP_GUARD_KERNEL', '1').strip() != '0'
+if _FINITE:                 # compile or load it now: a whole vector and a strided view, with and without a box
+    _guard_1d(np.zeros(2), math.inf, _NO_BOX, _NO_BOX)
+    _guard_1d(np.zeros(4)[::2], 1.0, np.zeros(1) - 1.0, np.ones(1))
+
+#: the reasons of ``_guard_1d``'s codes (quadmanip_model.supervision.REASONS' names)
+GUARD_REASONS = (None, "nonfinite", "magnitude", "workspace")
+
+
+def guard_code(a, bound: float, box: tuple | None) -> int | None:
+    """``_guard_1d``'s code for ``a`` against ``bound`` and ``box`` = (lo, hi) (float64 1-D, or None)
+    when ``a`` is a 1-D float64 array at least as long as the box and the kernels are enabled; None
+    otherwise (the caller then runs its numpy checks). One compiled call, ~0.3 µs, where the numpy
+    checks of an accepted array cost ~2-3 µs (InputGuard, every message of every node)."""
+    if not _GUARD or type(a) is not np.ndarray or a.ndim != 1 or a.dtype != np.float64:
+        return None
+    if box is None:
+        return _guard_1d(a, float(bound), _NO_BOX, _NO_BOX)
+    lo, hi = box
+    if a.shape[0] < lo.shape[0]:
+        return None
+    return _guard_1d(a, float(bound), lo, hi)
+

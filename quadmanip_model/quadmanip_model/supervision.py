@@ -29,6 +29,8 @@ from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
+from .compiled import GUARD_REASONS, guard_code
+
 REASONS = ("nonfinite", "magnitude", "workspace", "out_of_order", "tick_jump")
 
 # Status bits of JointAccelCommand / ActuatorCommand / DObOutput (docs/interfaces.md)
@@ -97,9 +99,17 @@ class InputGuard:
         self.rejected.setdefault("workspace", 0)
 
     def _array_reason(self, arrays: dict) -> str | None:
+        limits, boxes = self.limits, self._boxes
         for key, value in arrays.items():
+            box = boxes.get(key)
+            # one compiled call when it can (a 1-D float64 array, the kernels enabled): the same
+            # verdict as the checks below, in their order (quadmanip_model.compiled.guard_code)
+            code = guard_code(value, limits.get(key, math.inf), box)
+            if code is not None:
+                if code:
+                    return GUARD_REASONS[code]
+                continue
             a = value if type(value) is np.ndarray and value.dtype == np.float64 else np.asarray(value, dtype=float)
-            box = self._boxes.get(key)
             if box is None and a.size:
                 # fast path (one reduction): a NaN peak fails `<=`, an infinite one fails `< inf`;
                 # anything that fails goes through the exact checks below for its reason

@@ -174,3 +174,60 @@ def test_latched_join_after_finish_releases_only_complete_ticks():
         return out
     assert run(finish=False) == [0, 1, 2, 3]   # tick 3 released without its measurement
     assert run(finish=True) == [0, 1, 2]
+
+
+def _random_arrays(rng, n: int):
+    """Arrays a guard sees, and the ones that make it refuse: NaN, +-inf, huge, at the bound,
+    strided views, integer arrays and lists (those go to numpy)."""
+    specials = [np.nan, np.inf, -np.inf, 1e300, -1e300, 10.0, -10.0, 0.0]
+    for _ in range(n):
+        size = int(rng.integers(0, 9))
+        a = rng.normal(0.0, 6.0, size)
+        for i in range(size):
+            if rng.random() < 0.15:
+                a[i] = specials[rng.integers(len(specials))]
+        kind = rng.integers(6)
+        if kind == 0:
+            yield np.repeat(a, 2)[::2]          # a strided view
+        elif kind == 1:
+            yield a.tolist()
+        elif kind == 2 and np.all(np.abs(a) < 1e6):
+            yield np.round(a).astype(np.int64)
+        else:
+            yield a
+
+
+def test_guard_compiled_verdict_equals_numpy_checks(monkeypatch):
+    """The compiled guard (quadmanip_model.compiled.guard_code) returns the reason the numpy checks
+    return, for every array, bound and box, including the order of the reasons (a NaN beside a huge
+    value is `nonfinite`, a huge value inside the box is `magnitude`)."""
+    from quadmanip_model import compiled
+    if not compiled._GUARD:
+        pytest.skip("the compiled guard is off (QUADMANIP_COMPILED=0, QUADMANIP_GUARD_KERNEL=0 or no numba)")
+    rng = np.random.default_rng(7)
+    box = (np.array([-5.0, -5.0, -1.0]), np.array([5.0, 5.0, 8.0]))
+    used = 0
+    verdicts = {"nonfinite": 0, "magnitude": 0, "workspace": 0, None: 0}
+    for limit in (math.inf, 10.0, 3):
+        for with_box in (False, True):
+            arrays = list(_random_arrays(rng, 400))
+            for i in range(0, len(arrays) - 1, 2):
+                pair = {"a": arrays[i], "b": arrays[i + 1]}
+                limits = {"a": limit, "b": 10.0}
+                boxes = {"a": box} if with_box else {}
+                try:
+                    fast = InputGuard("g", limits, boxes)._array_reason(pair)
+                except ValueError:
+                    fast = "error"
+                used += compiled.guard_code(pair["a"], limit, InputGuard("g", limits, boxes)._boxes.get("a")) is not None
+                monkeypatch.setattr(compiled, "_GUARD", False)
+                try:
+                    slow = InputGuard("g", limits, boxes)._array_reason(pair)
+                except ValueError:
+                    slow = "error"
+                monkeypatch.setattr(compiled, "_GUARD", True)
+                assert fast == slow, (pair, limit, with_box)
+                if fast != "error":
+                    verdicts[fast] += 1
+    assert used > 600                          # the compiled path was taken, not only numpy
+    assert all(n > 20 for n in verdicts.values()), verdicts    # every verdict was exercised
