@@ -41,6 +41,8 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
+from .ddsgate import DdsGate
+from .ddsgate import enabled as gate_enabled
 from .link import Links
 from .localbus import BACKGROUND_ATTR, LATEST_ONLY_ATTR, LocalBus, eligible_sub, type_name
 from .rtsched import enter_fifo, loop_fifo_from_env
@@ -199,6 +201,7 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
     published = None
     tap = None
     links = None
+    gate = None
     try:
         for f in factories:
             nodes.append(f(stopper))
@@ -208,6 +211,11 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
                 ex.add_node(n)
         for o in own:
             o.start()
+        # the DDS gate (quadmanip_ros.ddsgate) on rclpy's own publish, inside every other wrapper: a
+        # topic no DDS reader matched is not handed to DDS, and is still counted, tapped and delivered
+        gate = DdsGate() if gate_enabled() else None
+        if gate is not None:
+            gate.wrap_nodes(nodes)
         publish_cost = os.environ.get("QUADMANIP_PUBLISH_COST", "0") == "1"
         published = count_publishes(nodes, cost=publish_cost)
         # the record tap (quadmanip_ros.tap) after the counters: what it sends was counted as published
@@ -274,6 +282,8 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
                 own.pop(0).finish(second=True)
             except Exception as exc:
                 print(f"error while finishing a node with its own loop: {exc}", file=sys.stderr, flush=True)
+        if gate is not None:
+            print("DDS_GATE " + json.dumps({"skipped": gate.counts()}), flush=True)
         if tap is not None:     # the end frame: what this process sent the recorder and dropped
             closed = tap.close()    # counted after: a spill the recorder never took counts as dropped
             print("TAP " + json.dumps({**tap.counts(), "closed": closed}), flush=True)
