@@ -10,13 +10,14 @@ writer's history and finds no reader), ten times a tick in the single deployment
 What a reader sees is unchanged except at the moment it joins:
 
 - The gate looks at the publisher's matched-subscription count (``get_subscription_count``, ~1 µs)
-  at most every ``refresh_ns`` (0.1 s) from inside ``publish``, and whenever anything else asks the
+  at most every ``refresh_ns`` (10 ms) from inside ``publish``, and whenever anything else asks the
   publisher for its count: the start-up barriers (the plant's before its first tick, every node's
   readiness announcement) ask exactly that before the run starts, so a reader that is part of the
   run is matched *and seen* before the first message. A reader that joins mid-run (a teleoperation
-  console, a user's own recorder) gets the topic from the next refresh on, at most 0.1 s after its
-  match; a volatile reader has no claim on samples published before it matched, and DDS discovery
-  itself takes longer than that.
+  console, a user's own recorder) gets the topic from the next look on, at most 10 ms after its
+  match: the messages of that window are not sent to it (without the gate it would have had them;
+  it cannot tell when its match completed anyway, and discovery itself takes far longer). The looks
+  cost ~1 µs per 10 ms per publisher.
 - Only volatile publishers are gated: a transient-local one (the readiness and run-state topics)
   keeps its history for late joiners, so it always publishes.
 - The publish counts (``PUBLISHED``), the local delivery, the links and the tap are outside the gate:
@@ -34,7 +35,7 @@ from typing import Any
 
 ENV = "QUADMANIP_DDS_GATE"
 #: how often a gated publisher looks at its matched-subscription count [ns]
-REFRESH_NS = 100_000_000
+REFRESH_NS = 10_000_000
 
 
 def enabled(env: dict[str, str] | None = None) -> bool:

@@ -30,12 +30,19 @@ def test_every_thread_of_a_child_is_switched_or_the_refusal_is_listed():
         ev = threading.Event()
         ts = [threading.Thread(target=ev.wait) for _ in range(3)]
         for t in ts: t.start()
-        res = enter_fifo(40)
-        late = []
-        t = threading.Thread(target=lambda: late.append(os.sched_getscheduler(0)))
-        t.start(); t.join()
-        pol = {tid: os.sched_getscheduler(int(tid)) for tid in os.listdir('/proc/self/task')}
-        ev.set()
+        try:
+            res = enter_fifo(40)
+            late = []
+            t = threading.Thread(target=lambda: late.append(os.sched_getscheduler(0)))
+            t.start(); t.join()
+            pol = {}
+            for tid in os.listdir('/proc/self/task'):
+                try:
+                    pol[tid] = os.sched_getscheduler(int(tid))
+                except ProcessLookupError:  # the late thread, still listed for a moment after join
+                    pass
+        finally:                # an error must not leave the waiting threads (and the child) hanging
+            ev.set()
         for t in ts: t.join()
         print(json.dumps({"res": res, "policies": sorted(set(pol.values())), "late": late,
                           "fifo": os.SCHED_FIFO}))
