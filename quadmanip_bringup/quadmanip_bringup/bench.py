@@ -418,9 +418,9 @@ VARIANTS = {
     "lean_local_nofifo": _variant("lean", _S, True, QUADMANIP_RT_PRIORITY="off"),
     "lean_local_split_fifo": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split", QUADMANIP_RT_PRIORITY="50"),
     # the input guards' numpy checks instead of their compiled kernel (quadmanip_model.compiled.guard_code)
+    "lean_local_guardpy": _variant("lean", _S, True, QUADMANIP_GUARD_KERNEL="0"),
     # every publish handed to DDS, with or without a matched reader (quadmanip_ros.ddsgate off)
     "lean_local_nogate": _variant("lean", _S, True, QUADMANIP_DDS_GATE="0"),
-    "lean_local_guardpy": _variant("lean", _S, True, QUADMANIP_GUARD_KERNEL="0"),
 }
 BASELINE = "baseline"
 DEFAULT_VARIANTS = ("baseline", "events", "lean_sync", "lean_local", "lean_local_fifo", "lean_local_nolink", "lean_local_dds")

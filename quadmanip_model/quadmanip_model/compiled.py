@@ -770,8 +770,8 @@ GUARD_REASONS = (None, "nonfinite", "magnitude", "workspace")
 def guard_code(a, bound: float, box: tuple | None) -> int | None:
     """``_guard_1d``'s code for ``a`` against ``bound`` and ``box`` = (lo, hi) (float64 1-D, or None)
     when ``a`` is a 1-D float64 array at least as long as the box and the kernels are enabled; None
-    otherwise (the caller then runs its numpy checks). One compiled call, ~0.3 µs, where the numpy
-    checks of an accepted array cost ~2-3 µs (InputGuard, every message of every node)."""
+    otherwise (the caller then runs its numpy checks). One compiled call: InputGuard checks an array
+    in ~1.2 µs with it, ~3.0 µs with numpy (12.9 µs with a box), for every message of every node."""
     if not _GUARD or type(a) is not np.ndarray or a.ndim != 1 or a.dtype != np.float64:
         return None
     if box is None:

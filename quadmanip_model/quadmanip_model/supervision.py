@@ -110,18 +110,17 @@ class InputGuard:
                     return GUARD_REASONS[code]
                 continue
             a = value if type(value) is np.ndarray and value.dtype == np.float64 else np.asarray(value, dtype=float)
+            bound = limits.get(key, math.inf)
             if box is None and a.size:
                 # fast path (one reduction): a NaN peak fails `<=`, an infinite one fails `< inf`;
                 # anything that fails goes through the exact checks below for its reason
                 peak = float(np.abs(a).max())
-                if peak <= self.limits.get(key, math.inf) and peak < math.inf:
+                if peak <= bound and peak < math.inf:
                     continue
             if not np.isfinite(a).all():
                 return "nonfinite"
-            bound = self.limits.get(key, math.inf)
             if a.size and float(np.abs(a).max()) > bound:
                 return "magnitude"
-            box = self._boxes.get(key)
             if box is not None:
                 lo, hi = box
                 part = a.ravel()[:lo.size]
