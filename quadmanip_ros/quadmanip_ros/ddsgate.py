@@ -25,7 +25,7 @@ What a reader sees is unchanged except at the moment it joins:
   skipped per topic (``run_nodes`` prints them as ``DDS_GATE``).
 
 ``QUADMANIP_DDS_GATE=0`` switches it off (every publish goes to DDS; the bench's ``lean_local_nogate``).
-This module imports no rclpy.
+This module imports no rclpy at import time (``_volatile`` reads rclpy.qos when a publisher is wrapped).
 """
 from __future__ import annotations
 
