@@ -421,6 +421,8 @@ VARIANTS = {
     "lean_local_guardpy": _variant("lean", _S, True, QUADMANIP_GUARD_KERNEL="0"),
     # every publish handed to DDS, with or without a matched reader (quadmanip_ros.ddsgate off)
     "lean_local_nogate": _variant("lean", _S, True, QUADMANIP_DDS_GATE="0"),
+    # the record tap writing each frame as it comes instead of one batch per loop turn (quadmanip_ros.tap)
+    "lean_local_tapframe": _variant("lean", _S, True, QUADMANIP_TAP_BATCH="0"),
 }
 BASELINE = "baseline"
 DEFAULT_VARIANTS = ("baseline", "events", "lean_sync", "lean_local", "lean_local_fifo", "lean_local_nolink", "lean_local_dds")

@@ -241,6 +241,13 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
             spin_once = loop.spin_once
         else:
             spin_once = lambda timeout_s: ex.spin_once(timeout_sec=timeout_s)  # noqa: E731
+        if tap is not None and tap.batch_bytes:
+            if executor == "events-future":     # no turn of ours to release a batch after
+                tap.batch_bytes = 0
+            else:                               # the tap's batch is written after every turn
+                def spin_once(timeout_s, _turn=spin_once, _release=tap.release):
+                    _turn(timeout_s)
+                    _release()
         profile_dir = os.environ.get("QUADMANIP_PROFILE")  # cProfile of the spin loop, one file a process
         if profile_dir:
             import cProfile

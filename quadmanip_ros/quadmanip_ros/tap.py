@@ -22,7 +22,12 @@ Nothing is lost between the publisher and the bag, and the publisher does not wa
   it, ``full="block"`` (lockstep: the bag must be complete) waits until the recorder has read the
   spill down to half; ``full="drop"`` (realtime: the control loop must not wait) drops the frame and
   counts it per topic.
-- When the process ends, :meth:`RecordTap.close` writes out the spill (waiting for the recorder, at
+- Frames are written in batches (``batch_bytes``, default :data:`BATCH_BYTES`; ``QUADMANIP_TAP_BATCH``
+  sets it, 0 = one write per frame): ``put`` appends the frame to the batch, and the batch is written
+  when it reaches ``batch_bytes`` or when :meth:`RecordTap.release` is called; what the pipe does
+  not take of it goes to the spill frame by frame, as above. ``run_nodes`` calls it after every turn of the loop, so no frame waits for a wait of the
+  loop; a tick's ~11 frames cost one ``write`` (~1.3 µs here) instead of eleven.
+- When the process ends, :meth:`RecordTap.close` writes out the batch, the spill (waiting for the recorder, at
   most ``timeout_s``) and an end frame with the count of frames published and dropped per
   topic; the recorder's summary carries them, so the runner can compare.
 
@@ -51,7 +56,10 @@ PIPE_BYTES = 1 << 20
 F_SETPIPE_SZ = 1031
 F_GETPIPE_SZ = 1032
 SPILL_LIMIT = 256 << 20
+#: frames a tap holds before one write [bytes] (:meth:`RecordTap.release`); 0: one write per frame
+BATCH_BYTES = 64 << 10
 ENV_FD = "QUADMANIP_TAP_FD"
+ENV_BATCH = "QUADMANIP_TAP_BATCH"
 ENV_TOPICS = "QUADMANIP_TAP_TOPICS"
 ENV_FULL = "QUADMANIP_TAP_FULL"
 ENV_PUBLISH = "QUADMANIP_TAP_PUBLISH"
@@ -77,7 +85,8 @@ def make_pipe(size: int = PIPE_BYTES) -> tuple[int, int]:
 class RecordTap:
     """The writing end, in a node process. ``topics``: the full topic names, in the shared order."""
 
-    def __init__(self, fd: int, topics: list[str], full: str = "block", spill_limit: int = SPILL_LIMIT):
+    def __init__(self, fd: int, topics: list[str], full: str = "block", spill_limit: int = SPILL_LIMIT,
+                 batch_bytes: int = BATCH_BYTES):
         if full not in FULL_POLICIES:
             raise TapError(f"{ENV_FULL}={full!r}: must be one of {', '.join(FULL_POLICIES)}")
         if len(topics) >= END:
@@ -100,6 +109,12 @@ class RecordTap:
         self.spill_max = 0          # the largest the spill has been [bytes]
         self.spilled = 0            # frames that went through the spill
         self.waits = 0              # times a full spill made ``put`` wait (full="block")
+        if int(batch_bytes) < 0:
+            raise TapError(f"{ENV_BATCH}={batch_bytes}: must be >= 0 (0: one write per frame)")
+        self.batch_bytes = int(batch_bytes)
+        self._batch = bytearray()   # frames not yet written (batch_bytes > 0)
+        self._batch_n = [0] * len(self.topics)     # frames of each topic in the batch
+        self.writes = 0             # writes that took bytes (batches, frames, spill)
         self._closed = False
 
     @classmethod
@@ -116,14 +131,21 @@ class RecordTap:
         topics = [t for t in env.get(ENV_TOPICS, "").split(",") if t]
         if not topics:
             raise TapError(f"{ENV_FD} is set but {ENV_TOPICS} names no topic")
-        return cls(fd, topics, env.get(ENV_FULL, "block") or "block")
+        batch_text = env.get(ENV_BATCH, "")
+        try:
+            batch = int(batch_text) if batch_text else BATCH_BYTES
+        except ValueError:
+            raise TapError(f"{ENV_BATCH}={batch_text!r}: not a number of bytes") from None
+        return cls(fd, topics, env.get(ENV_FULL, "block") or "block", batch_bytes=batch)
 
     # -- writing
 
     def _write(self, data) -> int:
         """Write what the pipe takes now; bytes written (0 if full). A closed reader breaks the tap."""
         try:
-            return os.write(self.fd, data)
+            n = os.write(self.fd, data)
+            self.writes += 1
+            return n
         except BlockingIOError:
             return 0
         except BrokenPipeError:
@@ -146,9 +168,18 @@ class RecordTap:
         return not spill
 
     def put(self, i: int, data: bytes, pub_ns: int) -> None:
-        """Send one frame of topic index ``i``: into the pipe, or behind the spill."""
+        """Send one frame of topic index ``i``: into the batch (written when it is full or at
+        :meth:`release`), or with ``batch_bytes=0`` into the pipe, or behind the spill."""
         if self.broken:
             self.dropped[i] += 1
+            return
+        if self.batch_bytes:
+            b = self._batch
+            b += FRAME.pack(len(data), i, pub_ns)
+            b += data
+            self._batch_n[i] += 1
+            if len(b) >= self.batch_bytes:
+                self.release()
             return
         frame = FRAME.pack(len(data), i, pub_ns) + data
         if not self.spill or self.flush():
@@ -173,6 +204,57 @@ class RecordTap:
         self.spill_max = max(self.spill_max, self.spill_bytes)
         self.spilled += 1
         self.published[i] += 1
+
+    def release(self) -> None:
+        """Write the batch (the frames ``put`` since the last release) in one ``write``. What the pipe
+        does not take goes behind the spill frame by frame, as ``put`` does with ``batch_bytes=0``:
+        the counts, the spill's limit and the policies are per frame whichever way a frame went."""
+        chunk = self._batch
+        if not chunk:
+            return
+        counts = self._batch_n
+        self._batch, self._batch_n = bytearray(), [0] * len(self.topics)
+        if self.broken:
+            self._count(self.dropped, counts)
+            return
+        n = self._write(chunk) if not self.spill or self.flush() else 0
+        if n == len(chunk):
+            self._count(self.published, counts)
+            return
+        pos, size, header = 0, len(chunk), FRAME.size
+        rest = []                               # (topic index, bytes not in the pipe, cut by the write)
+        while pos < size:
+            length, i, _ = FRAME.unpack_from(chunk, pos)
+            stop = pos + header + length
+            if stop <= n:
+                self.published[i] += 1          # wholly in the pipe
+            else:
+                rest.append((i, bytes(chunk[max(pos, n):stop]), pos < n))
+            pos = stop
+        for i, data, cut in rest:
+            if self.broken:
+                self.dropped[i] += 1
+                continue
+            # the rest of a frame the pipe took in part must follow it, whatever the limit
+            if not cut and self.spill_bytes + len(data) > self.spill_limit:
+                if self.drop:
+                    self.dropped[i] += 1
+                    continue
+                self.waits += 1
+                if not self._wait_until(self.spill_limit // 2):
+                    self.dropped[i] += 1
+                    continue
+            self.spill.append([i, data])
+            self.spill_bytes += len(data)
+            self.spill_max = max(self.spill_max, self.spill_bytes)
+            self.spilled += 1
+            self.published[i] += 1
+
+    @staticmethod
+    def _count(total: list, counts: list) -> None:
+        for i, n in enumerate(counts):
+            if n:
+                total[i] += n
 
     def _wait_until(self, limit: int, timeout_s: float | None = None) -> bool:
         """Wait until the spill holds at most ``limit`` bytes; False on timeout or a broken tap."""
@@ -228,7 +310,8 @@ class RecordTap:
     def counts(self) -> dict[str, Any]:
         return {"published": {t: n for t, n in zip(self.topics, self.published) if n},
                 "dropped": {t: n for t, n in zip(self.topics, self.dropped) if n},
-                "spilled": self.spilled, "spill_max_bytes": self.spill_max, "waits": self.waits}
+                "spilled": self.spilled, "spill_max_bytes": self.spill_max, "waits": self.waits,
+                "writes": self.writes, "batch_bytes": self.batch_bytes}
 
     def close(self, timeout_s: float = 30.0) -> bool:
         """Write out the spill and the end frame (the counts), waiting for the recorder at most
@@ -237,6 +320,7 @@ class RecordTap:
         if self._closed:
             return True
         self._closed = True
+        self.release()
         done = self._wait_until(0, timeout_s)
         if done:
             body = json.dumps(self.counts()).encode()

@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from quadmanip_ros.tap import END, FRAME, FrameParser, RecordTap, TapError, make_pipe
+from quadmanip_ros.tap import BATCH_BYTES, END, FRAME, FrameParser, RecordTap, TapError, make_pipe
 
 TOPICS = ["/a", "/b", "/c"]
 
@@ -29,6 +29,12 @@ def _read_all(r: int, parser: FrameParser, n: int, timeout_s: float = 10.0) -> l
     return got
 
 
+@pytest.fixture(params=[0, 700, BATCH_BYTES], ids=["per-frame", "batch-700", "batch-default"])
+def batch(request) -> int:
+    """The tap's ``batch_bytes``: one write per frame, a batch smaller than the 4 KiB pipe, the default."""
+    return request.param
+
+
 @pytest.fixture
 def pipe():
     r, w = make_pipe(4096)          # the smallest pipe: the spill is exercised at once
@@ -40,12 +46,13 @@ def pipe():
             pass
 
 
-def test_frames_round_trip_in_order_through_the_spill(pipe):
+def test_frames_round_trip_in_order_through_the_spill(pipe, batch):
     r, w = pipe
-    tap = RecordTap(w, TOPICS)
+    tap = RecordTap(w, TOPICS, batch_bytes=batch)
     n = 3000
     for k in range(n):              # nobody reads meanwhile: the pipe fills, the rest spills
         tap.put(k % 3, _payload(k), k)
+    tap.release()
     assert tap.spilled > 0 and tap.spill_bytes > 0 and not any(tap.dropped)
     parser = FrameParser(len(TOPICS))
     got = []
@@ -83,12 +90,13 @@ def test_an_unknown_topic_index_is_an_error():
         list(parser.feed(FRAME.pack(1, 2, 0) + b"x"))
 
 
-def test_drop_policy_drops_past_the_limit_and_counts(pipe):
+def test_drop_policy_drops_past_the_limit_and_counts(pipe, batch):
     r, w = pipe
-    tap = RecordTap(w, TOPICS, full="drop", spill_limit=20_000)
+    tap = RecordTap(w, TOPICS, full="drop", spill_limit=20_000, batch_bytes=batch)
     n = 2000
     for k in range(n):
         tap.put(0, _payload(k), k)
+    tap.release()
     assert tap.spill_bytes <= 20_000
     dropped, sent = tap.dropped[0], tap.published[0]
     assert dropped > 0 and sent + dropped == n and tap.waits == 0
@@ -108,9 +116,9 @@ def test_drop_policy_drops_past_the_limit_and_counts(pipe):
     assert parser.end["dropped"] == {"/a": dropped} and parser.end["published"] == {"/a": sent}
 
 
-def test_block_policy_waits_for_the_reader_past_the_limit(pipe):
+def test_block_policy_waits_for_the_reader_past_the_limit(pipe, batch):
     r, w = pipe
-    tap = RecordTap(w, TOPICS, full="block", spill_limit=20_000)
+    tap = RecordTap(w, TOPICS, full="block", spill_limit=20_000, batch_bytes=batch)
     n = 2000
     parser = FrameParser(len(TOPICS))
     got: list = []
@@ -126,6 +134,7 @@ def test_block_policy_waits_for_the_reader_past_the_limit(pipe):
     t.start()
     for k in range(n):
         tap.put(1, _payload(k), k)
+    tap.release()
     assert tap.waits > 0 and not any(tap.dropped)
     assert tap.close()
     t.join(10)
@@ -133,30 +142,34 @@ def test_block_policy_waits_for_the_reader_past_the_limit(pipe):
     assert parser.end["published"] == {"/b": n} and parser.end["waits"] == tap.waits
 
 
-def test_a_closed_reader_breaks_the_tap_without_raising(pipe):
+def test_a_closed_reader_breaks_the_tap_without_raising(pipe, batch):
     r, w = pipe
     os.close(r)
-    tap = RecordTap(w, TOPICS)
+    tap = RecordTap(w, TOPICS, batch_bytes=batch)
     tap.put(2, b"abc", 0)
     tap.put(2, b"def", 1)
+    tap.release()
     assert tap.broken and tap.dropped[2] == 2 and tap.published[2] == 0
     assert not tap.close(timeout_s=1.0)
 
 
-def test_close_gives_up_after_its_timeout_and_counts_the_spill_as_dropped(pipe):
+def test_close_gives_up_after_its_timeout_and_counts_the_spill_as_dropped(pipe, batch):
     r, w = pipe
-    tap = RecordTap(w, TOPICS)
+    tap = RecordTap(w, TOPICS, batch_bytes=batch)
     for k in range(500):
         tap.put(0, _payload(k), k)
-    in_spill = tap.spilled
-    assert in_spill > 0
+    tap.release()
+    # the frames still in the spill (``spilled`` counts those that went through it: with batches some
+    # left it again, a frame that fitted where the batch before it did not)
+    in_spill = len(tap.spill)
+    assert in_spill > 0 and tap.spilled >= in_spill
     t0 = time.monotonic()
     assert not tap.close(timeout_s=0.2)
     assert time.monotonic() - t0 < 5.0
     assert tap.dropped[0] == in_spill and tap.published[0] == 500 - in_spill
 
 
-def test_wrap_publishes_to_dds_first_then_taps(pipe):
+def test_wrap_publishes_to_dds_first_then_taps(pipe, batch):
     from geometry_msgs.msg import WrenchStamped
     from rclpy.serialization import deserialize_message
 
@@ -175,7 +188,7 @@ def test_wrap_publishes_to_dds_first_then_taps(pipe):
 
         def publish(self, msg):
             calls.append(("other", msg))
-    tap = RecordTap(w, TOPICS)
+    tap = RecordTap(w, TOPICS, batch_bytes=batch)
     pub, other = Pub(), Other()
     assert tap.wrap(pub) and not tap.wrap(other)
     msg = WrenchStamped()
@@ -183,6 +196,7 @@ def test_wrap_publishes_to_dds_first_then_taps(pipe):
     pub.publish(msg)
     pub.publish(b"raw-bytes")
     other.publish(msg)
+    tap.release()
     assert [c[0] for c in calls] == ["dds", "dds", "other"]
     assert calls[0][1] == fast_serialize(msg) and calls[1][1] == b"raw-bytes"   # serialised once: DDS gets the bytes
     got = list(FrameParser(len(TOPICS)).feed(os.read(r, 1 << 16)))
@@ -222,7 +236,7 @@ def test_end_index_is_reserved():
             os.close(w)
 
 
-def test_wrap_can_leave_the_serialisation_to_dds(pipe):
+def test_wrap_can_leave_the_serialisation_to_dds(pipe, batch):
     from geometry_msgs.msg import WrenchStamped
 
     from quadmanip_ros.cdr import fast_serialize
@@ -234,11 +248,12 @@ def test_wrap_can_leave_the_serialisation_to_dds(pipe):
 
         def publish(self, msg):
             calls.append(msg)
-    tap = RecordTap(w, TOPICS)
+    tap = RecordTap(w, TOPICS, batch_bytes=batch)
     pub = Pub()
     tap.wrap_nodes([type("N", (), {"publishers": [pub]})()], publish_bytes=False)
     msg = WrenchStamped()
     pub.publish(msg)
+    tap.release()
     assert calls == [msg]
     got = list(FrameParser(len(TOPICS)).feed(os.read(r, 1 << 16)))
     assert [(i, d) for i, d, _ in got] == [(0, fast_serialize(msg))]
@@ -248,3 +263,72 @@ def test_wrap_can_leave_the_serialisation_to_dds(pipe):
             tap.wrap_nodes([])
         finally:
             del os.environ["QUADMANIP_TAP_PUBLISH"]
+
+
+def _readable(fd: int) -> bool:
+    import select
+    return bool(select.select([fd], [], [], 0)[0])
+
+
+def test_a_batch_waits_for_release_then_goes_in_one_write():
+    """Frames put under ``batch_bytes`` stay in the process until ``release`` (the loop's turn ends),
+    then go in one ``write``, in order; a batch that reaches ``batch_bytes`` is written by ``put``."""
+    r, w = make_pipe()
+    try:
+        tap = RecordTap(w, TOPICS, batch_bytes=4000)
+        for k in range(11):                     # one tick of the flight: ~11 frames
+            tap.put(k % 3, _payload(k), k)
+        assert not _readable(r) and tap.writes == 0 and tap.published == [0, 0, 0]
+        tap.release()
+        assert tap.writes == 1 and tap.published == [4, 4, 3]
+        parser = FrameParser(len(TOPICS))
+        got = list(parser.feed(os.read(r, 1 << 16)))
+        assert got == [(k % 3, _payload(k), k) for k in range(11)]
+        tap.release()                           # nothing held: nothing written
+        assert tap.writes == 1
+        k = 11
+        while tap.writes == 1:                  # past batch_bytes: put writes the batch itself
+            tap.put(0, _payload(k), k)
+            k += 1
+        assert sum(len(_payload(j)) + FRAME.size for j in range(11, k)) >= 4000
+        assert sum(len(_payload(j)) + FRAME.size for j in range(11, k - 1)) < 4000
+        got = list(parser.feed(os.read(r, 1 << 16)))
+        assert got == [(0, _payload(j), j) for j in range(11, k)]
+        assert tap.close()                      # the end frame
+        assert list(parser.feed(os.read(r, 1 << 16))) == [] and parser.end["published"]["/a"] == 4 + (k - 11)
+        assert parser.end["writes"] == 2 and tap.writes == 3     # the two batches; then the end frame
+        assert parser.end["batch_bytes"] == 4000
+    finally:
+        os.close(r)
+
+
+def test_close_writes_a_batch_never_released(pipe, batch):
+    r, w = pipe
+    tap = RecordTap(w, TOPICS, batch_bytes=batch)
+    for k in range(5):
+        tap.put(1, _payload(k), k)
+    assert tap.close()
+    parser = FrameParser(len(TOPICS))
+    got = []
+    while True:
+        chunk = os.read(r, 1 << 16)
+        if not chunk:
+            break
+        got += list(parser.feed(chunk))
+    assert got == [(1, _payload(k), k) for k in range(5)] and parser.end["published"] == {"/b": 5}
+
+
+def test_from_env_takes_the_batch_size():
+    r, w = make_pipe()
+    try:
+        env = {"QUADMANIP_TAP_FD": str(w), "QUADMANIP_TAP_TOPICS": "/a"}
+        assert RecordTap.from_env(env).batch_bytes == BATCH_BYTES
+        assert RecordTap.from_env({**env, "QUADMANIP_TAP_BATCH": "0"}).batch_bytes == 0
+        assert RecordTap.from_env({**env, "QUADMANIP_TAP_BATCH": "512"}).batch_bytes == 512
+        with pytest.raises(TapError, match="QUADMANIP_TAP_BATCH='lots'"):
+            RecordTap.from_env({**env, "QUADMANIP_TAP_BATCH": "lots"})
+        with pytest.raises(TapError, match="must be >= 0"):
+            RecordTap.from_env({**env, "QUADMANIP_TAP_BATCH": "-1"})
+    finally:
+        os.close(r)
+        os.close(w)
