@@ -222,6 +222,44 @@ def test_background_delivery_waits_for_an_idle_loop_and_keeps_the_newest():
     assert later_calls == [2]
 
 
+def test_drain_stops_at_its_budget_and_the_next_drain_goes_on_in_order():
+    """The `single` lockstep loop never empties the queue (each delivery publishes the next message):
+    a drain ends once :data:`DRAIN_BUDGET_NS` of wall time has passed (the loop then looks at rcl),
+    with the DDS publishes of what it delivered done, and the next drain goes on where it stopped."""
+    from quadmanip_msgs.msg import Measurement
+    from quadmanip_ros.localbus import DRAIN_BUDGET_NS, LocalBus
+
+    clock = [0]
+    dds = []
+
+    class FakePub:
+        def __init__(self):
+            self.publish = lambda m: dds.append(m.tick)
+
+    bus = LocalBus()
+    pub = FakePub()
+    got = []
+    msg = Measurement()
+
+    def node(m):                                   # 1 ms of work per message, then the next tick
+        got.append(m.tick)
+        clock[0] += 1_000_000
+        msg.tick = m.tick + 1
+        pub.publish(msg)
+
+    bus._wrap(pub, ([(node, [0, 0, 0, 0, 0])], []))
+    msg.tick = 0
+    pub.publish(msg)
+    per_drain = DRAIN_BUDGET_NS // 1_000_000
+    bus.drain(pc=lambda: clock[0])
+    assert got == list(range(per_drain))            # stopped at the budget, not before
+    assert dds == list(range(per_drain + 1))        # what was published, sent to DDS as the drain ended
+    assert len(bus.queue) == 1 and not bus.deferred
+    bus.drain(budget_ns=3_000_000, pc=lambda: clock[0])
+    assert got == list(range(per_drain + 3))        # in order, nothing lost or repeated
+    assert dds == list(range(per_drain + 4))
+
+
 def test_background_off_runs_every_delivery_in_the_drain():
     from quadmanip_msgs.msg import Measurement
     from quadmanip_ros.localbus import BACKGROUND_ATTR, LocalBus

@@ -62,6 +62,12 @@ from collections import deque
 import numpy as np
 from rclpy.qos import DurabilityPolicy
 
+#: how long one drain may run [ns] before the loop looks at rcl again (timers, services, DDS readers).
+#: Only the `single` deployment in lockstep reaches it (its whole loop is local; elsewhere a drain ends
+#: with the tick). 2 ms until session 16: the rcl wait that follows each budget cost ~4 % of that
+#: loop (py-spy); at 20 ms it is under 1 %, and a timer or service of the process waits <= 20 ms.
+DRAIN_BUDGET_NS = 20_000_000
+
 _PLANS: dict = {}
 _ARRAY, _MESSAGE, _LIST, _PYARRAY, _PLAIN = range(5)
 
@@ -333,10 +339,13 @@ class LocalBus:
                     _append((_targets, clone(msg)))
         pub.publish = publish
 
-    def drain(self, budget_ns: int = 2_000_000, pc=time.perf_counter_ns) -> None:
-        """Deliver queued messages until the queue is empty or ``budget_ns`` of wall time has passed
-        (in the `single` deployment the whole lockstep loop is local: without a budget the timers and
-        services of the process would wait until the run ends)."""
+    def drain(self, budget_ns: int | None = None, pc=time.perf_counter_ns) -> None:
+        """Deliver queued messages until the queue is empty or ``budget_ns`` (default
+        :data:`DRAIN_BUDGET_NS`) of wall time has passed (in the `single` deployment the whole lockstep
+        loop is local: without a budget the timers and services of the process would wait until the
+        run ends)."""
+        if budget_ns is None:
+            budget_ns = DRAIN_BUDGET_NS
         q = self.queue
         t_end = pc() + budget_ns
         self.seen = True
