@@ -194,6 +194,8 @@ class DeclaredParams:
 
     def take_pending(self) -> Params | None:
         """The validated new `Params` if a run-time change is waiting, else None (call between cycles)."""
+        if self._pending is None:       # the common case, each tick: no lock (one attribute read)
+            return None
         with self._lock:
             p, self._pending = self._pending, None
         return p

@@ -549,8 +549,11 @@ class Plant:
             f.n_evals += int(counts[0])
             f.n_active += int(counts[1])
 
-    def truth(self) -> Truth:
-        """Ground truth at the current tick (see :class:`Truth`)."""
+    def truth(self, copy: bool = True) -> Truth:
+        """Ground truth at the current tick (see :class:`Truth`). ``copy=False``: the arrays are the
+        plant's own buffers (read-only use, valid until the next ``step`` or ``reset``), without the
+        copies and the dataclass constructor (~8 µs of the ~18 µs a call, measured); for a caller that
+        copies what it needs at once (the plant node's ground-truth message)."""
         b = self._truth_buf
         if self._truth_tick != self._tick:
             if self._tick_kernel is None:
@@ -561,6 +564,16 @@ class Plant:
                 compiled_rhs.truth_terms(ch, ws, P, self._x, self._truth_flat)
             self._truth_tick = self._tick
         a = self.actuators
+        if not copy:
+            view = object.__new__(Truth)        # frozen: fill its __dict__ (the same fields as below)
+            view.__dict__.update(
+                t=self.t, tick=self._tick, q=self._q, dq=self._dq, ddq=b['ddq'], chi_e=b['chi_e'],
+                dchi_e=b['dchi_e'], F_e=b['F_e'], tau_l=b['tau_l'], F_w=b['F_w'], tau_w=b['tau_w'],
+                tau_gyro=b['tau_gyro'], u_command=a.u_command, u_applied=a.u_applied, clip_low=a.clip_low,
+                clip_high=a.clip_high, inertia_scale=self._forces.inertia_scale,
+                inertia_mode=self._forces.inertia_mode, actuator_scale=a.scale, contact_model=self._env['model'],
+                wind_enabled=self._wind_enabled)
+            return view
         return Truth(
             t=self.t, tick=self._tick, q=self._q.copy(), dq=self._dq.copy(), ddq=b['ddq'].copy(),
             chi_e=b['chi_e'].copy(), dchi_e=b['dchi_e'].copy(), F_e=b['F_e'].copy(),

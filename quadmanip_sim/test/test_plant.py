@@ -89,6 +89,37 @@ def test_truth_satisfies_eq_dyn_gen(params, kind) -> None:
     np.testing.assert_allclose(tr.dchi_e, plant.kinematics.ee_rate(tr.q, tr.dq), atol=1e-14)
 
 
+@pytest.mark.parametrize('compiled', [True, False])
+def test_truth_view_equals_the_copy_and_follows_the_plant(params, compiled, monkeypatch) -> None:
+    """``truth(copy=False)`` has every field of ``truth()``, equal, in the plant's own buffers (so it
+    changes with the next step), while the copy does not."""
+    if not compiled:
+        monkeypatch.setenv('QUADMANIP_COMPILED', '0')
+    plant = Plant(params, {'noise': False, 'dq0': [0.2, -0.1, 0.1, 0.3, 0.2, -0.2, 1.0, -0.5]})
+    assert plant.compiled is compiled
+    u = plant.hover_input() + np.array([0.1, 0.0, -0.1, 0.05, 0.01, -0.01])
+    for _ in range(3):
+        plant.step(u)
+    copy, view = plant.truth(), plant.truth(copy=False)
+    assert type(view) is type(copy)
+    assert set(vars(view)) == set(vars(copy))
+    arrays = [f for f, v in vars(copy).items() if isinstance(v, np.ndarray)]
+    assert len(arrays) == 15
+    for f, v in vars(copy).items():
+        if f in arrays:
+            np.testing.assert_array_equal(getattr(view, f), v, err_msg=f)
+            assert not np.shares_memory(getattr(plant.truth(), f), getattr(view, f)), f
+        else:
+            assert getattr(view, f) == v, f
+    q_then, ddq_then = copy.q.copy(), copy.ddq.copy()
+    plant.step(u)
+    after = plant.truth()
+    assert np.array_equal(copy.q, q_then) and np.array_equal(copy.ddq, ddq_then)     # the copy stays
+    np.testing.assert_array_equal(view.q, after.q)          # the view is the plant's state now
+    np.testing.assert_array_equal(view.ddq, after.ddq)
+    assert not np.array_equal(view.q, q_then)
+
+
 def test_wind_force_is_eq_Fwxy(params) -> None:
     plant = Plant(params.with_overrides({'environment.kind': 'none'}), {
         'noise': False, 'q0': [0, 0, 1.3, 0.2, 0.1, -0.05, 0, 0],
