@@ -1,6 +1,14 @@
 """Arrays <-> messages, in one place, so that the nodes and the in-process engine write the very same
 bytes (lockstep determinism is checked bit for bit). Every function fills a preallocated message in
-place and returns it; stamps are integer nanoseconds t_k = k dt."""
+place and returns it; stamps are integer nanoseconds t_k = k dt.
+
+The fixed-size arrays are copied into the message's own arrays (its slots, ``msg._q[:] = q``), not
+assigned through rosidl's setters: a setter makes a new array each time (``numpy.array(value)``;
+with ``ROS_PYTHON_CHECK_FIELDS=1`` it keeps the caller's array instead), ~0.8 µs an array against
+~0.45, and a tick fills 11 messages with ~35 arrays (the ground truth took 11 µs, measured in
+docs/performance.md "Session 16"). The values are the same float64 numbers either way
+(tests/test_convert.py compares the bytes with a fill through the setters); an input of the wrong
+length raises ValueError, where the unchecked setter took any length."""
 from __future__ import annotations
 
 import numpy as np
@@ -25,7 +33,7 @@ def measurement(msg: Measurement, tick: int, ns: int, q) -> Measurement:
     set_stamp(msg.header.stamp, ns)
     msg.header.frame_id = FRAME
     msg.tick = tick
-    msg.q = q
+    msg._q[:] = q
     return msg
 
 
@@ -33,12 +41,15 @@ def ground_truth(msg: GroundTruth, tick: int, ns: int, truth, chi_e_ref=None) ->
     set_stamp(msg.header.stamp, ns)
     msg.header.frame_id = FRAME
     msg.tick = tick
-    msg.q, msg.dq, msg.ddq = truth.q, truth.dq, truth.ddq
-    msg.chi_e, msg.dchi_e = truth.chi_e, truth.dchi_e
-    msg.chi_e_ref = _NAN6 if chi_e_ref is None else chi_e_ref
-    msg.contact_wrench = truth.F_e
-    msg.wind_force = truth.F_w
-    msg.u_applied = truth.u_applied
+    msg._q[:] = truth.q
+    msg._dq[:] = truth.dq
+    msg._ddq[:] = truth.ddq
+    msg._chi_e[:] = truth.chi_e
+    msg._dchi_e[:] = truth.dchi_e
+    msg._chi_e_ref[:] = _NAN6 if chi_e_ref is None else chi_e_ref
+    msg._contact_wrench[:] = truth.F_e
+    msg._wind_force[:] = truth.F_w
+    msg._u_applied[:] = truth.u_applied
     return msg
 
 
@@ -61,7 +72,9 @@ def reference(msg: TaskReference, tick: int, ns: int, chi, dchi, ddchi) -> TaskR
     set_stamp(msg.header.stamp, ns)
     msg.header.frame_id = FRAME
     msg.tick = tick
-    msg.chi, msg.dchi, msg.ddchi = chi, dchi, ddchi
+    msg._chi[:] = chi
+    msg._dchi[:] = dchi
+    msg._ddchi[:] = ddchi
     return msg
 
 
@@ -70,7 +83,8 @@ def joint_accel(msg: JointAccelCommand, tick: int, ns: int, ddzeta_des, ddchi_de
     set_stamp(msg.header.stamp, ns)
     msg.header.frame_id = FRAME
     msg.tick = tick
-    msg.ddzeta_des, msg.ddchi_des = ddzeta_des, ddchi_des
+    msg._ddzeta_des[:] = ddzeta_des
+    msg._ddchi_des[:] = ddchi_des
     msg.jacobian_sigma_min = float(sigma_min)
     msg.status = int(status)
     return msg
@@ -80,7 +94,7 @@ def actuator(msg: ActuatorCommand, tick: int, ns: int, u, status: int) -> Actuat
     set_stamp(msg.header.stamp, ns)
     msg.header.frame_id = FRAME
     msg.tick = tick
-    msg.u = u
+    msg._u[:] = u
     msg.status = int(status)
     return msg
 
@@ -89,7 +103,10 @@ def dob_output(msg: DObOutput, tick: int, ns: int, tau, tau_dis_hat, ddq_des, si
     set_stamp(msg.header.stamp, ns)
     msg.header.frame_id = FRAME
     msg.tick = tick
-    msg.tau, msg.tau_dis_hat, msg.ddq_des, msg.sigma_ref = tau, tau_dis_hat, ddq_des, sigma_ref
+    msg._tau[:] = tau
+    msg._tau_dis_hat[:] = tau_dis_hat
+    msg._ddq_des[:] = ddq_des
+    msg._sigma_ref[:] = sigma_ref
     msg.status = int(status)
     return msg
 
@@ -99,7 +116,10 @@ def environment(msg: EnvironmentEstimate, tick: int, ns: int, F_e_hat, stiffness
     set_stamp(msg.header.stamp, ns)
     msg.header.frame_id = FRAME
     msg.tick = tick
-    msg.contact_wrench, msg.stiffness, msg.damping, msg.wind = F_e_hat, stiffness, damping, wind
+    msg._contact_wrench[:] = F_e_hat
+    msg._stiffness[:] = stiffness
+    msg._damping[:] = damping
+    msg._wind[:] = wind
     msg.forgetting_factor, msg.residual_norm = float(eta), float(residual)
     msg.skipped_updates, msg.status = int(skipped), int(status)
     return msg

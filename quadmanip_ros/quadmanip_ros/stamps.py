@@ -9,7 +9,9 @@ def tick_to_ns(tick: int, dt_ns: int) -> int:
 
 
 def set_stamp(stamp: Time, ns: int) -> None:
-    stamp.sec, stamp.nanosec = divmod(ns, 1_000_000_000)
+    """``stamp`` = ``ns`` [int ns] as (sec, nanosec), written to its slots (the setters' range checks,
+    when ROS_PYTHON_CHECK_FIELDS=1, cannot fail for an int ns of a run: 0.3 µs instead of 0.85)."""
+    stamp._sec, stamp._nanosec = divmod(ns, 1_000_000_000)
 
 
 def stamp_ns(stamp: Time) -> int:

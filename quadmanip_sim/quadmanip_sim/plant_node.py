@@ -432,8 +432,7 @@ class PlantNode(Node):
         convert.clock(self._m_clock, ns)    # also the diagnostics' stamp
         if self.pub_clock is not None:
             self.pub_clock.publish(self._m_clock)
-        # the plant's buffers, no copies: every publish path copies or serialises the message at once
-        # (the messages are refilled in place anyway, quadmanip_ros.localbus.clone)
+        # the plant's buffers, no copies: convert.ground_truth copies them into the message's own arrays
         tr = p.truth(copy=False)
         self.pub_truth.publish(convert.ground_truth(self._m_truth, k, ns, tr))
         self.pub_wrench.publish(convert.wrench(self._m_wrench, ns, tr.F_e))
