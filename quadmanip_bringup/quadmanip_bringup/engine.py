@@ -276,7 +276,7 @@ class Engine:
             else:
                 F = F_prev      # nothing new: the impedance stage uses the last estimate it received
             if rec:
-                tr = plant.truth()
+                tr = plant.truth(copy=False)    # the plant's buffers: the fills below copy them
                 self._rec("clock", convert.clock(m["clock"], ns), ns)
                 self._rec("meas", convert.measurement(m["meas"], k, ns, q_meas), ns)
                 if self.record_truth:

@@ -4,9 +4,9 @@ place and returns it; stamps are integer nanoseconds t_k = k dt.
 
 The fixed-size arrays are copied into the message's own arrays (its slots, ``msg._q[:] = q``), not
 assigned through rosidl's setters: a setter makes a new array each time (``numpy.array(value)``;
-with ``ROS_PYTHON_CHECK_FIELDS=1`` it keeps the caller's array instead), ~0.8 µs an array against
-~0.45, and a tick fills 11 messages with ~35 arrays (the ground truth took 11 µs, measured in
-docs/performance.md "Session 16"). The values are the same float64 numbers either way
+with ``ROS_PYTHON_CHECK_FIELDS=1`` it keeps the caller's array instead), and a tick fills 11
+messages with ~35 arrays: ~40 % less per fill this way (the ground truth 3.2-4.1 µs against 6.9-10.5,
+timeit in one run, docs/performance.md "Session 16"). The values are the same float64 numbers either way
 (tests/test_convert.py compares the bytes with a fill through the setters); an input of the wrong
 length raises ValueError, where the unchecked setter took any length."""
 from __future__ import annotations

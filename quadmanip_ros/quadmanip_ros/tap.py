@@ -25,10 +25,11 @@ Nothing is lost between the publisher and the bag, and the publisher does not wa
 - Frames are written in batches (``batch_bytes``, default :data:`BATCH_BYTES`; ``QUADMANIP_TAP_BATCH``
   sets it, 0 = one write per frame): ``put`` appends the frame to the batch, and the batch is written
   when it reaches ``batch_bytes`` or when :meth:`RecordTap.release` is called; what the pipe does
-  not take of it goes to the spill frame by frame, as above. ``run_nodes`` calls it after every turn of the loop, so no frame waits for a wait of the
-  loop; a tick's ~11 frames cost one ``write`` (~1.3 µs here) instead of eleven.
-- When the process ends, :meth:`RecordTap.close` writes out the batch, the spill (waiting for the recorder, at
-  most ``timeout_s``) and an end frame with the count of frames published and dropped per
+  not take of it goes to the spill frame by frame, as above. ``run_nodes`` releases after every
+  turn of the loop, so no frame waits for a wait of the loop; a tick's ~11 frames cost one
+  ``write`` (~1.3 µs here) instead of eleven.
+- When the process ends, :meth:`RecordTap.close` writes out the batch, the spill (waiting for the
+  recorder, at most ``timeout_s``) and an end frame with the count of frames published and dropped per
   topic; the recorder's summary carries them, so the runner can compare.
 
 Frame (little endian): ``u32 payload length, u16 topic index, i64 publish time [ns, system clock]``,

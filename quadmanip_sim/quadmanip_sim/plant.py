@@ -564,25 +564,18 @@ class Plant:
                 compiled_rhs.truth_terms(ch, ws, P, self._x, self._truth_flat)
             self._truth_tick = self._tick
         a = self.actuators
+        fields = dict(
+            t=self.t, tick=self._tick, q=self._q, dq=self._dq, ddq=b['ddq'], chi_e=b['chi_e'],
+            dchi_e=b['dchi_e'], F_e=b['F_e'], tau_l=b['tau_l'], F_w=b['F_w'], tau_w=b['tau_w'],
+            tau_gyro=b['tau_gyro'], u_command=a.u_command, u_applied=a.u_applied, clip_low=a.clip_low,
+            clip_high=a.clip_high, inertia_scale=self._forces.inertia_scale,
+            inertia_mode=self._forces.inertia_mode, actuator_scale=a.scale, contact_model=self._env['model'],
+            wind_enabled=self._wind_enabled)
         if not copy:
-            view = object.__new__(Truth)        # frozen: fill its __dict__ (the same fields as below)
-            view.__dict__.update(
-                t=self.t, tick=self._tick, q=self._q, dq=self._dq, ddq=b['ddq'], chi_e=b['chi_e'],
-                dchi_e=b['dchi_e'], F_e=b['F_e'], tau_l=b['tau_l'], F_w=b['F_w'], tau_w=b['tau_w'],
-                tau_gyro=b['tau_gyro'], u_command=a.u_command, u_applied=a.u_applied, clip_low=a.clip_low,
-                clip_high=a.clip_high, inertia_scale=self._forces.inertia_scale,
-                inertia_mode=self._forces.inertia_mode, actuator_scale=a.scale, contact_model=self._env['model'],
-                wind_enabled=self._wind_enabled)
+            view = object.__new__(Truth)        # frozen: its __dict__ filled directly, no constructor
+            view.__dict__.update(fields)
             return view
-        return Truth(
-            t=self.t, tick=self._tick, q=self._q.copy(), dq=self._dq.copy(), ddq=b['ddq'].copy(),
-            chi_e=b['chi_e'].copy(), dchi_e=b['dchi_e'].copy(), F_e=b['F_e'].copy(),
-            tau_l=b['tau_l'].copy(), F_w=b['F_w'].copy(), tau_w=b['tau_w'].copy(),
-            tau_gyro=b['tau_gyro'].copy(), u_command=a.u_command.copy(), u_applied=a.u_applied.copy(),
-            clip_low=a.clip_low.copy(), clip_high=a.clip_high.copy(),
-            inertia_scale=self._forces.inertia_scale, inertia_mode=self._forces.inertia_mode,
-            actuator_scale=a.scale.copy(),
-            contact_model=self._env['model'], wind_enabled=self._wind_enabled)
+        return Truth(**{k: v.copy() if type(v) is np.ndarray else v for k, v in fields.items()})
 
     @property
     def clip_counts(self) -> np.ndarray:
