@@ -191,8 +191,16 @@ class RecordTap:
             if self.broken:
                 self.dropped[i] += 1
                 return
-            frame = frame[n:]           # the rest of a frame the pipe took in part
-        elif self.spill_bytes + len(frame) > self.spill_limit:
+            if n:
+                self._spill(i, frame[n:], cut=True)
+                return
+        self._spill(i, frame)
+
+    def _spill(self, i: int, data, cut: bool = False) -> None:
+        """Queue a frame of topic ``i`` behind the spill; past ``spill_limit`` wait (``block``) or drop
+        (``drop``) and count. ``cut``: the rest of a frame the pipe took in part, which must follow
+        it whatever the limit."""
+        if not cut and self.spill_bytes + len(data) > self.spill_limit:
             if self.drop:
                 self.dropped[i] += 1
                 return
@@ -200,8 +208,8 @@ class RecordTap:
             if not self._wait_until(self.spill_limit // 2):
                 self.dropped[i] += 1
                 return
-        self.spill.append([i, frame])
-        self.spill_bytes += len(frame)
+        self.spill.append([i, data])
+        self.spill_bytes += len(data)
         self.spill_max = max(self.spill_max, self.spill_bytes)
         self.spilled += 1
         self.published[i] += 1
@@ -235,21 +243,8 @@ class RecordTap:
         for i, data, cut in rest:
             if self.broken:
                 self.dropped[i] += 1
-                continue
-            # the rest of a frame the pipe took in part must follow it, whatever the limit
-            if not cut and self.spill_bytes + len(data) > self.spill_limit:
-                if self.drop:
-                    self.dropped[i] += 1
-                    continue
-                self.waits += 1
-                if not self._wait_until(self.spill_limit // 2):
-                    self.dropped[i] += 1
-                    continue
-            self.spill.append([i, data])
-            self.spill_bytes += len(data)
-            self.spill_max = max(self.spill_max, self.spill_bytes)
-            self.spilled += 1
-            self.published[i] += 1
+            else:
+                self._spill(i, data, cut)
 
     @staticmethod
     def _count(total: list, counts: list) -> None:

@@ -29,6 +29,16 @@ def _read_all(r: int, parser: FrameParser, n: int, timeout_s: float = 10.0) -> l
     return got
 
 
+def _read_to_end(r: int, parser: FrameParser) -> list:
+    """Every frame until the writer closes the pipe."""
+    got: list = []
+    while True:
+        chunk = os.read(r, 1 << 16)
+        if not chunk:
+            return got
+        got += list(parser.feed(chunk))
+
+
 @pytest.fixture(params=[0, 700, BATCH_BYTES], ids=["per-frame", "batch-700", "batch-default"])
 def batch(request) -> int:
     """The tap's ``batch_bytes``: one write per frame, a batch smaller than the 4 KiB pipe, the default."""
@@ -103,12 +113,7 @@ def test_drop_policy_drops_past_the_limit_and_counts(pipe, batch):
     parser = FrameParser(len(TOPICS))
     closer = threading.Thread(target=tap.close)
     closer.start()
-    got = []
-    while True:
-        chunk = os.read(r, 1 << 16)
-        if not chunk:
-            break
-        got += list(parser.feed(chunk))
+    got = _read_to_end(r, parser)
     closer.join()
     assert len(got) == sent
     stamps = [t for _, _, t in got]
@@ -309,12 +314,7 @@ def test_close_writes_a_batch_never_released(pipe, batch):
         tap.put(1, _payload(k), k)
     assert tap.close()
     parser = FrameParser(len(TOPICS))
-    got = []
-    while True:
-        chunk = os.read(r, 1 << 16)
-        if not chunk:
-            break
-        got += list(parser.feed(chunk))
+    got = _read_to_end(r, parser)
     assert got == [(1, _payload(k), k) for k in range(5)] and parser.end["published"] == {"/b": 5}
 
 
