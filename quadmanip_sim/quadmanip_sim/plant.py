@@ -553,7 +553,7 @@ class Plant:
         """Ground truth at the current tick (see :class:`Truth`). ``copy=False``: the arrays are the
         plant's own buffers (read-only use, valid until the next ``step`` or ``reset``), without the
         copies and the dataclass constructor (~8 µs of the ~18 µs a call, measured); for a caller that
-        copies what it needs at once (the plant node's ground-truth message)."""
+        copies what it needs at once (the ground-truth message of the plant node and of the engine)."""
         b = self._truth_buf
         if self._truth_tick != self._tick:
             if self._tick_kernel is None:
