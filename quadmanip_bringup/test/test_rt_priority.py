@@ -10,7 +10,8 @@ import subprocess
 import pytest
 
 from quadmanip_bringup import runner
-from quadmanip_bringup.runner import RunError, check_rt_priority, rt_priority, rt_refusal, run_ros, scheduling_of
+from quadmanip_bringup.runner import (PlantFault, RunError, check_rt_priority, rt_priority, rt_refusal, run_ros,
+                                      scheduling_of)
 from quadmanip_bringup.scenario import load
 
 
@@ -55,8 +56,14 @@ def test_auto_where_refused_runs_in_the_normal_class_and_says_so(tmp_path, monke
         return real_run(cmd, *a, **kw)
     monkeypatch.setattr(runner.subprocess, "run", run)
     monkeypatch.delenv("QUADMANIP_RT_PRIORITY", raising=False)
-    res = run_ros(load("paper", ["duration=0.3"]), tmp_path / "bag", deploy="aircraft", clock="realtime",
-                  record=False)
+    try:
+        res = run_ros(load("paper", ["duration=0.3"]), tmp_path / "bag", deploy="aircraft", clock="realtime",
+                      record=False)
+    except PlantFault as fault:
+        # In the normal class a stall of the machine can delay a command past the plant's 50 ms
+        # watchdog (once in session 16's CI: 1 tick held); the run is then a failed flight, which is
+        # not what this test is about. What it is about is in the result all the same.
+        res = fault.result
     assert res["rt_priority"] is None and "not permitted here" in res["rt_note"]
     assert "note: the node processes run in the normal scheduling class" in capfd.readouterr().err
     assert all("SCHED_FIFO" not in s["policy"] for s in res["scheduling"].values()), res["scheduling"]
