@@ -111,13 +111,14 @@ def test_fills_write_the_bytes_the_setters_write(seed):
         want_bytes = fast_serialize(want)
         assert fast_serialize(got) == want_bytes, cls.__name__
         assert fast_serialize(deserialize_message(serialize_message(got), cls)) == want_bytes, cls.__name__
-        for slot in cls.__slots__:              # no array shared with the inputs or the reference
+        inputs = [a for a in args if isinstance(a, np.ndarray)]
+        if isinstance(args[2], types.SimpleNamespace):     # the ground truth's arrays
+            inputs += list(vars(args[2]).values())
+        for slot in cls.__slots__:              # no array shared with the inputs
             v = getattr(got, slot)
             if isinstance(v, np.ndarray):
                 assert v.dtype == np.float64
-                assert not any(isinstance(a, np.ndarray) and np.shares_memory(v, a) for a in args), slot
-                assert all(not np.shares_memory(v, a) for a in vars(args[2]).values()) \
-                    if isinstance(args[2], types.SimpleNamespace) else True
+                assert not any(np.shares_memory(v, a) for a in inputs), slot
 
 
 def test_a_refill_changes_every_field_and_leaves_earlier_copies_alone():
