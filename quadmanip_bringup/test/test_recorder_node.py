@@ -398,7 +398,7 @@ def test_drain_after_the_taps_ended_does_not_wait_for_expect_count(monkeypatch):
 
 
 def test_recorder_counts_the_samples_dds_reports_lost(tmp_path, domain, recorders, publisher_node):
-    """Publishers with a keep-last 1 history and the recorder process stopped for 2 s: what the
+    """Publishers with a keep-last 1 history and the recorder process stopped for 0.5 s: what the
     reliable protocol cannot repair DDS reports as lost, and received + lost is what was published
     (each topic, exactly: the counter misses no event)."""
     from geometry_msgs.msg import WrenchStamped
@@ -420,10 +420,18 @@ def test_recorder_counts_the_samples_dds_reports_lost(tmp_path, domain, recorder
     wait_matched(pubs, rec)
     ticks = 4000
 
+    # The stall stays well under Fast DDS's shared-memory health check (healthy_check_timeout_ms,
+    # 1000 ms by default). A listener frozen across two checks more than that apart gets its port
+    # marked bad (SharedMemGlobal::Port::WatchTask::update_status_all_listeners), and then writer and
+    # reader each regenerate it; when they end up on different segments the recorder hears nothing
+    # more and no loss is reported. A 2 s stall did that in CI 1 time in ~40 (received: exactly what
+    # was published before the stop, 0 lost); /dev/shm showed the port regenerated after 2 s stalls
+    # and never after 0.5 s ones (docs/performance.md, session 18). 0.5 s still overflows the port's
+    # 512-descriptor queue: ~1000 samples are lost at these rates.
     def stall() -> None:
         time.sleep(0.5)
         os.killpg(rec.proc.pid, signal.SIGSTOP)
-        time.sleep(2.0)
+        time.sleep(0.5)
         os.killpg(rec.proc.pid, signal.SIGCONT)
 
     staller = threading.Thread(target=stall)
