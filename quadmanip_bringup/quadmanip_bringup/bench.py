@@ -423,6 +423,8 @@ VARIANTS = {
     "lean_local_nogate": _variant("lean", _S, True, QUADMANIP_DDS_GATE="0"),
     # the record tap writing each frame as it comes instead of one batch per loop turn (quadmanip_ros.tap)
     "lean_local_tapframe": _variant("lean", _S, True, QUADMANIP_TAP_BATCH="0"),
+    # Python's cyclic GC as it comes, instead of freezing what start-up left (quadmanip_ros.gcstats)
+    "lean_local_gcdefault": _variant("lean", _S, True, QUADMANIP_GC="default"),
 }
 BASELINE = "baseline"
 DEFAULT_VARIANTS = ("baseline", "events", "lean_sync", "lean_local", "lean_local_fifo", "lean_local_nolink", "lean_local_dds")
@@ -619,6 +621,9 @@ def ros_run(scenario, deploy: str, workdir: pathlib.Path, record: bool = True, v
     rt = [v for _, v in _log_lines(logs, "REALTIME_STATS")]
     if rt:
         d["realtime"] = rt[-1]
+    # each node process's GC policy and the collections of its loop (quadmanip_ros.gcstats)
+    loops = dict(_log_lines(logs, "GC"))
+    d["gc"] = {name: {**policy, "loop": loops.get(name)} for name, policy in _log_lines(logs, "GC_POLICY")}
     rec = res.get("recorder") or {}
     if rec:
         ticks = scenario.ticks

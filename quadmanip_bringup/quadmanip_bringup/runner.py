@@ -17,6 +17,7 @@ import sys
 import time
 from dataclasses import dataclass
 
+from quadmanip_ros import gcstats
 from quadmanip_ros import topics as T
 from quadmanip_ros.rtsched import ENV_LOOP_FIFO, parse_priority
 
@@ -306,6 +307,10 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
                            "--deploy processes")
     host = recorder_host(deploy) if record else None
     tap = record and host is None and recorder_tap()
+    try:
+        gcstats.policy_from_env()       # a bad QUADMANIP_GC fails here, not in every node process
+    except gcstats.GcPolicyError as exc:
+        raise RunError(str(exc)) from None
     if host is not None and kill:
         raise RunError("--kill with QUADMANIP_RECORDER_HOST=controllers: killing a node process would kill "
                        "the recorder it hosts and leave the bag unfinished; fault injection needs the "

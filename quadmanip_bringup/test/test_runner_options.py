@@ -40,3 +40,14 @@ def test_fault_injection_is_refused_with_a_hosted_recorder(tmp_path, monkeypatch
     with pytest.raises(RunError, match="recorder in its own process"):
         run_ros(load("paper", ["duration=1"]), tmp_path / "bag", kill={"impedance+dob+ftrls+reference": 0.5})
     assert not (tmp_path / "bag").exists()
+
+
+def test_an_unknown_gc_policy_is_refused_before_anything_starts(tmp_path, monkeypatch):
+    """``QUADMANIP_GC`` reaches every node process: a typo fails the run once, with the choices,
+    not each process at its loop."""
+    from quadmanip_bringup.runner import run_ros
+    from quadmanip_bringup.scenario import load
+    monkeypatch.setenv("QUADMANIP_GC", "frozen")
+    with pytest.raises(RunError, match="QUADMANIP_GC='frozen': must be one of freeze, default"):
+        run_ros(load("paper", ["duration=1"]), tmp_path / "bag")
+    assert not (tmp_path / "bag").exists()

@@ -41,6 +41,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
+from . import gcstats
 from .ddsgate import DdsGate
 from .ddsgate import enabled as gate_enabled
 from .link import Links
@@ -229,6 +230,9 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
         if links is not None:
             links.handshake(*loop_topics(nodes, subscribe=lean_local))
             links.wrap_nodes(nodes)
+        # the cyclic GC (quadmanip_ros.gcstats): what start-up left frozen, then the loop's collections counted
+        print("GC_POLICY " + json.dumps(gcstats.apply(gcstats.policy_from_env())), flush=True)
+        gc_stats = gcstats.GcStats().start()
         fifo = loop_fifo_from_env()     # the runner's QUADMANIP_RT_PRIORITY, taken as the loop starts
         if fifo is not None:
             if own:             # a hosted recorder's thread would go with it: it stays below the loop
@@ -259,6 +263,8 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
         else:
             while not stopper.future.done():
                 spin_once(0.1)
+        gc_stats.stop()
+        print("GC " + json.dumps(gc_stats.describe()), flush=True)
         if profile_dir:
             prof.disable()
             names = "+".join(n.get_name() for n in nodes)
