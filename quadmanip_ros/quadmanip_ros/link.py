@@ -307,6 +307,31 @@ class Links:
         self.outs, self.ins = [], []
 
 
+def wait_readable(fds: list[int], timeout_ns: int, spin_ns: int = 0) -> tuple[list[int], bool]:
+    """The link pipes of ``fds`` that are readable within ``timeout_ns``, and whether a poll ran out.
+
+    With ``spin_ns`` > 0 it first polls (zero-timeout ``select``) for up to ``spin_ns`` (never
+    longer than ``timeout_ns``) before it blocks for the rest. On a VM whose idle vCPUs halt, a
+    thread woken from a blocking wait can wait ~1 ms for its vCPU (docs/performance.md, "Session 18");
+    a polling thread does not sleep. Returns ([], False) at once for no fds."""
+    if not fds:
+        return [], False
+    if spin_ns > 0 and timeout_ns > 0:
+        pc = time.perf_counter_ns
+        start = pc()
+        end = start + min(spin_ns, timeout_ns)
+        while True:
+            ready = select.select(fds, [], [], 0)[0]
+            if ready:
+                return ready, False
+            now = pc()
+            if now >= end:
+                break
+        timeout_ns = max(0, timeout_ns - (now - start))
+        return select.select(fds, [], [], timeout_ns / 1e9)[0], True
+    return select.select(fds, [], [], timeout_ns / 1e9)[0], False
+
+
 def make_links(names: list[str], block_s: float) -> tuple[dict[str, dict[str, str]], dict[str, tuple[int, ...]], list[int]]:
     """For the runner: a pipe from every node process to every other one. Returns ({process: its
     environment additions}, {process: the fds to pass it}, every fd made, for the caller to close once

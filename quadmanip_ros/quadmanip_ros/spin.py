@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import json
 import os
-import select
 import signal
 import sys
 import time
@@ -44,7 +43,7 @@ from rclpy.task import Future
 from . import gcstats
 from .ddsgate import DdsGate
 from .ddsgate import enabled as gate_enabled
-from .link import Links
+from .link import Links, wait_readable
 from .localbus import BACKGROUND_ATTR, LATEST_ONLY_ATTR, LocalBus, eligible_sub, type_name
 from .rtsched import enter_fifo, loop_fifo_from_env
 from .tap import RecordTap
@@ -379,10 +378,11 @@ class LeanLoop:
         self.bus = LocalBus(defer_dds=local_defer_enabled(), detach=local_detach_enabled(),
                             background=local_background_enabled(),
                             linked=self.links.served if self.links is not None else None) if local else None
-        # Busy-poll for up to spin_ns before a blocking wait (QUADMANIP_SPIN_US, default 0 = off). On a
-        # VM whose idle vCPUs halt, the first DDS call after a blocking wait costs several times a
-        # warm one (docs/performance.md, "Wake-ups"); polling keeps the thread warm while the next
-        # message is due soon, at the price of the CPU spent polling.
+        # Busy-poll for up to spin_ns before a blocking wait (QUADMANIP_SPIN_US, default 0 = off): the
+        # rcl wait, or the link pipes' select (link.wait_readable). On a VM whose idle vCPUs halt, the
+        # first DDS call after a blocking wait costs several times a warm one (docs/performance.md,
+        # "Wake-ups"), and a woken thread can wait ~1 ms for its vCPU ("Session 18"); polling keeps
+        # the thread warm while the next message is due soon, at the price of the CPU spent polling.
         self.spin_ns = int(float(os.environ.get("QUADMANIP_SPIN_US", "0")) * 1e3)
         self.spin_misses = 0
         self.slow_period_ns = int(slow_period_s * 1e9)
@@ -480,7 +480,8 @@ class LeanLoop:
                     wait = self._timer_wait_ns()
                     self._timers_due = pc() + wait
                     timeout_ns = max(0, min(timeout_ns, wait, self._next_rcl_poll - pc()))
-                ready = select.select(fds, [], [], timeout_ns / 1e9)[0] if fds else []
+                ready, spun_out = wait_readable(fds, timeout_ns, self.spin_ns)
+                self.spin_misses += spun_out
             if ready or links.pending:
                 self._deliver_links(ready)
                 if self.ex.stale:

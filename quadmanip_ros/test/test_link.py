@@ -216,3 +216,32 @@ def test_make_links_gives_every_process_a_pipe_to_every_other():
     finally:
         for fd in made:
             os.close(fd)
+
+
+def test_wait_readable_blocks_polls_and_reports_a_poll_that_ran_out():
+    """link.wait_readable: what the lean loop waits on between ticks. Data already there comes back
+    at once, with or without polling; data that comes while it polls is taken by the poll; nothing
+    at all comes back empty after the timeout, and only then does a poll count as run out."""
+    import threading
+
+    from quadmanip_ros.link import wait_readable
+
+    r, w = os.pipe()
+    try:
+        assert wait_readable([], 10_000_000, 1_000_000) == ([], False)
+        assert wait_readable([r], 20_000_000, 0) == ([], False)            # blocking, nothing came
+        assert wait_readable([r], 20_000_000, 5_000_000) == ([], True)     # polled 5 ms, then blocked
+        assert wait_readable([r], 20_000_000, 50_000_000) == ([], True)    # the poll never outlasts the timeout
+        os.write(w, b"x")
+        assert wait_readable([r], 20_000_000, 0) == ([r], False)
+        assert wait_readable([r], 20_000_000, 5_000_000) == ([r], False)
+        os.read(r, 1)
+        writer = threading.Timer(0.01, os.write, (w, b"y"))     # comes while it polls (up to 2 s)
+        writer.start()
+        try:
+            assert wait_readable([r], 5_000_000_000, 2_000_000_000) == ([r], False)
+        finally:
+            writer.join()
+    finally:
+        os.close(r)
+        os.close(w)
