@@ -74,7 +74,36 @@ def machine_info() -> dict[str, Any]:
             versions[mod] = None
     return {"nproc": nproc, "cpu_count": os.cpu_count(), "cpu_model": model,
             "loadavg": list(os.getloadavg()), "python": platform.python_version(),
-            "platform": platform.platform(), "rmw": os.environ.get("RMW_IMPLEMENTATION"), **versions}
+            "platform": platform.platform(), "rmw": os.environ.get("RMW_IMPLEMENTATION"), **versions,
+            "idle": idle_config()}
+
+
+def idle_config(root: pathlib.Path = pathlib.Path("/")) -> dict[str, Any]:
+    """How this machine idles and shares its CPUs with real-time threads, which the realtime figures
+    depend on (docs/performance.md, "Session 18" and "Session 19"): the cpuidle driver and governor,
+    the haltpoll driver's guest poll limit [ns] (0: an idle vCPU halts at once), the kernel's RT
+    throttling (``sched_rt_runtime_us`` of ``sched_rt_period_us``) and the kernel's preemption model
+    from its command line. A value this machine does not have is None."""
+    def read(rel: str) -> str | None:
+        try:
+            return (root / rel).read_text().strip()
+        except OSError:
+            return None
+
+    def num(rel: str) -> int | None:
+        v = read(rel)
+        try:
+            return int(v) if v is not None else None
+        except ValueError:
+            return None
+    cmdline = (read("proc/cmdline") or "").split()
+    preempt = next((a.split("=", 1)[1] for a in cmdline if a.startswith("preempt=")), None)
+    return {"cpuidle_driver": read("sys/devices/system/cpu/cpuidle/current_driver"),
+            "cpuidle_governor": read("sys/devices/system/cpu/cpuidle/current_governor"),
+            "guest_halt_poll_ns": num("sys/module/haltpoll/parameters/guest_halt_poll_ns"),
+            "sched_rt_runtime_us": num("proc/sys/kernel/sched_rt_runtime_us"),
+            "sched_rt_period_us": num("proc/sys/kernel/sched_rt_period_us"),
+            "preempt": preempt}
 
 
 def git_commit() -> str | None:
@@ -392,6 +421,9 @@ VARIANTS = {
     "lean_local": _variant("lean", _S, True),
     "lean_local_async": _variant("lean", _A, True),
     "lean_local_spin": _variant("lean", _S, True, QUADMANIP_SPIN_US="1000"),
+    # polling in one role's processes only (runner.spin_plan): the plant's, or the controllers'
+    "lean_local_spin_plant": _variant("lean", _S, True, QUADMANIP_SPIN_US="plant:1000"),
+    "lean_local_spin_ctl": _variant("lean", _S, True, QUADMANIP_SPIN_US="controllers:1000"),
     "lean_local_nice": _variant("lean", _S, True, QUADMANIP_RECORDER_NICE="10"),
     "lean_local_wake0": _variant("lean", _S, True, QUADMANIP_RECORDER_WAKE_PERIOD="0"),
     "lean_local_nodefer": _variant("lean", _S, True, QUADMANIP_LOCAL_DEFER="0"),
@@ -624,6 +656,7 @@ def ros_run(scenario, deploy: str, workdir: pathlib.Path, record: bool = True, v
     # each node process's GC policy and the collections of its loop (quadmanip_ros.gcstats)
     loops = dict(_log_lines(logs, "GC"))
     d["gc"] = {name: {**policy, "loop": loops.get(name)} for name, policy in _log_lines(logs, "GC_POLICY")}
+    d["spin"] = dict(_log_lines(logs, "SPIN")) or None
     rec = res.get("recorder") or {}
     if rec:
         ticks = scenario.ticks
@@ -835,12 +868,14 @@ def _realtime_md(r: dict[str, Any], key: str, label: str) -> list[str]:
                   "Missed: ticks stepped before the command answering that tick's measurement had arrived. "
                   "Latency: measurement publish -> command received, at the plant (µs). Lost: published - "
                   "written to the bag, 1 kHz topics.", "",
+                  "Steal: share of the machine's CPU time its hypervisor gave to others during the loop "
+                  "(misses follow it: docs/performance.md, \"Session 19\").", "",
                   "| variant | ticks | missed | latency p50 | p99 | max | timer period p99 | plant µs/tick p50 "
-                  "| lost | CPU (cores) | target |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "| lost | CPU (cores) | steal | target |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for v, run in rts.items():
             rt = run.get("realtime") or {}
             if not run.get("available") and not rt:
-                lines.append(f"| `{v}` | failed: {run.get('error', '')[:100]} | | | | | | | | | |")
+                lines.append(f"| `{v}` | failed: {run.get('error', '')[:100]} | | | | | | | | | | |")
                 continue
             if not run.get("available"):   # the counters up to the fault
                 rt = {**rt, "ticks": f"{rt.get('ticks')} (failed: {run.get('error', '')[:60]})"}
@@ -851,6 +886,7 @@ def _realtime_md(r: dict[str, Any], key: str, label: str) -> list[str]:
                          f"{_f(lat.get('p50'), '{:.0f}')} | {_f(lat.get('p99'), '{:.0f}')} | "
                          f"{_f(lat.get('max'), '{:.0f}')} | {_f(per.get('p99'), '{:.0f}')} | "
                          f"{_f(pc.get('p50'), '{:.0f}')} | {run.get('recorder_lost_total')} | {_proc_cells(run)} | "
+                         f"{_f((run.get('machine_window') or {}).get('steal_pct'), '{:.2f} %')} | "
                          f"<= {100 * RT_TARGETS['missed_fraction']:g} %, p99 <= {RT_TARGETS['latency_p99_us']:g}, 0 |")
         lines.append("")
         for v, run in rts.items():

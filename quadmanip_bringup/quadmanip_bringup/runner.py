@@ -157,6 +157,44 @@ def cpu_plan(mode: str | None = None) -> dict[str, set] | None:
     return {"plant": {cpus[0]}, "recorder": rec, "controllers": set(cpus[1:])}
 
 
+ENV_SPIN_US = "QUADMANIP_SPIN_US"
+SPIN_ROLES = ("plant", "controllers")
+
+
+def spin_plan(value: str | None = None) -> dict[str, str] | None:
+    """``QUADMANIP_SPIN_US`` -> {role: the value each node process of that role gets}, or None to
+    leave the variable to every process as it is. A number (µs, 0 = off) polls in every node process
+    (``quadmanip_ros.spin.LeanLoop.spin_ns``); ``plant:N``, ``controllers:N`` or both, comma-separated,
+    poll only in that role's processes (``plant``: the one with the plant; ``controllers``: every
+    other node process) and nowhere else. Why per role: docs/performance.md, "Session 19"."""
+    v = (os.environ.get(ENV_SPIN_US, "") if value is None else value).strip()
+    if ":" not in v:
+        if v:
+            _spin_us(v, v)
+        return None
+    plan = {r: "0" for r in SPIN_ROLES}
+    seen: set[str] = set()
+    for part in v.split(","):
+        role, sep, us = part.partition(":")
+        role = role.strip()
+        if not sep or role not in SPIN_ROLES or role in seen:
+            raise RunError(f"{ENV_SPIN_US}={v!r}: each part must be plant:N or controllers:N (µs), once each, "
+                           "or the whole value one number for every node process")
+        seen.add(role)
+        plan[role] = _spin_us(us.strip(), v)
+    return plan
+
+
+def _spin_us(us: str, whole: str) -> str:
+    try:
+        f = float(us)
+    except ValueError:
+        f = float("nan")
+    if not f >= 0.0 or f == float("inf"):
+        raise RunError(f"{ENV_SPIN_US}={whole!r}: {us!r} is not a number of microseconds >= 0")
+    return us
+
+
 ENV_RT_PRIORITY = "QUADMANIP_RT_PRIORITY"
 #: the SCHED_FIFO priority ``auto`` takes (ros2_control's controller manager asks for 50 too)
 AUTO_RT_PRIORITY = 50
@@ -311,6 +349,7 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
         gcstats.policy_from_env()       # a bad QUADMANIP_GC fails here, not in every node process
     except gcstats.GcPolicyError as exc:
         raise RunError(str(exc)) from None
+    spins = spin_plan()                 # so does a bad QUADMANIP_SPIN_US
     if host is not None and kill:
         raise RunError("--kill with QUADMANIP_RECORDER_HOST=controllers: killing a node process would kill "
                        "the recorder it hosts and leave the bag unfinished; fault injection needs the "
@@ -447,6 +486,8 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
                 fds = (*fds, *link_fds[base])
             if fifo is not None:     # taken by the process as its loop starts (quadmanip_ros.rtsched)
                 p_env = {**p_env, ENV_LOOP_FIFO: str(fifo)}
+            if spins is not None:
+                p_env = {**p_env, ENV_SPIN_US: spins["plant" if "plant" in group else "controllers"]}
             p = _start(name, cmd, p_env, logdir, cpus=plan.get("plant" if "plant" in group else "controllers"),
                        pass_fds=fds)
             if tap:

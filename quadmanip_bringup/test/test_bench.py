@@ -228,3 +228,25 @@ def test_proc_sampler_machine_window_on_this_machine():
     assert 0.0 <= m["steal_pct"] <= 100.0
     assert m["cpu_pressure_pct"] is None or 0.0 <= m["cpu_pressure_pct"] <= 100.0 * (os.cpu_count() or 1)
     assert s.machine(0.0, 1.0) is None          # no sample in that window
+
+
+def test_idle_config_reads_what_the_machine_has_and_none_for_the_rest(tmp_path):
+    from quadmanip_bringup.bench import idle_config
+    def put(rel, text):
+        p = tmp_path / rel
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(text)
+    put("proc/cmdline", "console=ttyS0 quiet preempt=none cpuidle_haltpoll.force=1\n")
+    put("sys/devices/system/cpu/cpuidle/current_driver", "haltpoll\n")
+    put("sys/devices/system/cpu/cpuidle/current_governor", "haltpoll\n")
+    put("sys/module/haltpoll/parameters/guest_halt_poll_ns", "0\n")
+    put("proc/sys/kernel/sched_rt_runtime_us", "950000\n")
+    put("proc/sys/kernel/sched_rt_period_us", "garbage\n")
+    assert idle_config(tmp_path) == {"cpuidle_driver": "haltpoll", "cpuidle_governor": "haltpoll",
+                                     "guest_halt_poll_ns": 0, "sched_rt_runtime_us": 950000,
+                                     "sched_rt_period_us": None, "preempt": "none"}
+    empty = tmp_path / "none"
+    empty.mkdir()
+    assert idle_config(empty) == dict.fromkeys(("cpuidle_driver", "cpuidle_governor", "guest_halt_poll_ns",
+                                                "sched_rt_runtime_us", "sched_rt_period_us", "preempt"))
+    assert set(bench.machine_info()["idle"]) == set(idle_config(empty))

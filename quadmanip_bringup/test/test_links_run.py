@@ -69,3 +69,15 @@ def test_a_killed_process_ends_its_links_and_the_others_go_on(tmp_path):
     plant_out = links["plant"]["out"]
     assert plant_out["ftrls"]["broken"] and plant_out["dob"]["sent"]["/quadmanip/sim/measurement"] == 3000
     assert links["impedance"]["in"]["ftrls"]["eof"]
+
+
+def test_a_per_role_poll_budget_reaches_that_roles_process_only(tmp_path, monkeypatch):
+    """``QUADMANIP_SPIN_US=controllers:N``: the flight computer polls its pipes, the plant does not;
+    the loop still flies every tick."""
+    monkeypatch.setenv("QUADMANIP_SPIN_US", "controllers:200")
+    out = tmp_path / "spin"
+    run_ros(load("paper", [f"duration={DURATION}"]), out, deploy="aircraft")
+    spin = _lines(out, "SPIN")
+    assert spin["impedance+dob+ftrls+reference"]["us"] == 200.0 and spin["plant"]["us"] == 0.0, spin
+    assert spin["plant"]["ran_out"] == 0
+    assert len(bd.load_run(out, (bd.ACTUATOR_CMD,))[bd.ACTUATOR_CMD]) == TICKS

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from quadmanip_bringup.runner import DEPLOYMENTS, RunError, _ros_arg, recorder_host
+from quadmanip_bringup.runner import DEPLOYMENTS, RunError, _ros_arg, recorder_host, spin_plan
 
 
 def test_the_recorder_has_its_own_process_by_default(monkeypatch):
@@ -49,5 +49,34 @@ def test_an_unknown_gc_policy_is_refused_before_anything_starts(tmp_path, monkey
     from quadmanip_bringup.scenario import load
     monkeypatch.setenv("QUADMANIP_GC", "frozen")
     with pytest.raises(RunError, match="QUADMANIP_GC='frozen': must be one of freeze, default"):
+        run_ros(load("paper", ["duration=1"]), tmp_path / "bag")
+    assert not (tmp_path / "bag").exists()
+
+
+def test_a_spin_number_goes_to_every_process_as_it_is(monkeypatch):
+    monkeypatch.delenv("QUADMANIP_SPIN_US", raising=False)
+    assert spin_plan() is None
+    assert spin_plan("") is None and spin_plan("0") is None and spin_plan("600") is None
+    assert spin_plan(" 250.5 ") is None
+
+
+def test_a_per_role_spin_polls_in_that_role_only_and_off_elsewhere():
+    assert spin_plan("controllers:600") == {"plant": "0", "controllers": "600"}
+    assert spin_plan("plant:400") == {"plant": "400", "controllers": "0"}
+    assert spin_plan("plant:400, controllers:600") == {"plant": "400", "controllers": "600"}
+
+
+@pytest.mark.parametrize("bad", ["gpu:5", "controllers:x", "controllers:-1", "plant:1,plant:2", "controllers:",
+                                 "controllers:600,", "abc", "-5", "nan", "inf", "controllers:inf"])
+def test_a_bad_spin_value_is_refused_with_the_grammar(bad):
+    with pytest.raises(RunError, match="QUADMANIP_SPIN_US="):
+        spin_plan(bad)
+
+
+def test_a_bad_spin_value_is_refused_before_anything_starts(tmp_path, monkeypatch):
+    from quadmanip_bringup.runner import run_ros
+    from quadmanip_bringup.scenario import load
+    monkeypatch.setenv("QUADMANIP_SPIN_US", "controller:600")
+    with pytest.raises(RunError, match="plant:N or controllers:N"):
         run_ros(load("paper", ["duration=1"]), tmp_path / "bag")
     assert not (tmp_path / "bag").exists()

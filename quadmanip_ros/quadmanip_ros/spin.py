@@ -284,6 +284,8 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
                                                  for t, c in published.items() if c[0]}), flush=True)
         if loop is not None:
             print("EXECUTOR_STATS " + json.dumps(loop.stats_us()), flush=True)
+            # the poll budget this process had (QUADMANIP_SPIN_US) and how often a poll ran out
+            print("SPIN " + json.dumps({"us": loop.spin_ns / 1e3, "ran_out": loop.spin_misses}), flush=True)
             if loop.bus is not None:
                 print("LOCAL_DELIVERY " + json.dumps(loop.bus.describe()), flush=True)
     finally:
@@ -348,6 +350,21 @@ class LeanExecutor(SingleThreadedExecutor):
         super().remove_node(node)
 
 
+def spin_ns_from_env() -> int:
+    """The lean loop's poll budget [ns] from ``QUADMANIP_SPIN_US`` (µs; unset or empty: 0, off). A
+    per-role value (``controllers:600``) is for the runner, which gives each node process its
+    number (``quadmanip_bringup.runner.spin_plan``); a process started by hand needs the number."""
+    v = os.environ.get("QUADMANIP_SPIN_US", "").strip()
+    try:
+        us = float(v) if v else 0.0
+    except ValueError:
+        us = float("nan")
+    if not us >= 0.0 or us == float("inf"):
+        raise ValueError(f"QUADMANIP_SPIN_US={v!r}: a node process needs one number of microseconds >= 0 "
+                         "(per-role values such as controllers:600 are for the runner)")
+    return int(us * 1e3)
+
+
 class LeanLoop:
     """The per-tick path of ``QUADMANIP_EXECUTOR=lean``: one rcl wait set over every subscription and
     timer of the executor's nodes, kept (handles entered once) until an entity is created or
@@ -383,7 +400,7 @@ class LeanLoop:
         # first DDS call after a blocking wait costs several times a warm one (docs/performance.md,
         # "Wake-ups"), and a woken thread can wait ~1 ms for its vCPU ("Session 18"); polling keeps
         # the thread warm while the next message is due soon, at the price of the CPU spent polling.
-        self.spin_ns = int(float(os.environ.get("QUADMANIP_SPIN_US", "0")) * 1e3)
+        self.spin_ns = spin_ns_from_env()
         self.spin_misses = 0
         self.slow_period_ns = int(slow_period_s * 1e9)
         self.stats: dict[str, list] = {}

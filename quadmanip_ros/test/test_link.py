@@ -245,3 +245,16 @@ def test_wait_readable_blocks_polls_and_reports_a_poll_that_ran_out():
     finally:
         os.close(r)
         os.close(w)
+
+
+def test_the_lean_loops_poll_budget_comes_from_one_number(monkeypatch):
+    from quadmanip_ros.spin import spin_ns_from_env
+    monkeypatch.delenv("QUADMANIP_SPIN_US", raising=False)
+    assert spin_ns_from_env() == 0
+    for v, ns in (("", 0), ("0", 0), ("600", 600_000), (" 12.5 ", 12_500)):
+        monkeypatch.setenv("QUADMANIP_SPIN_US", v)
+        assert spin_ns_from_env() == ns
+    for bad in ("controllers:600", "-1", "nan", "inf", "x"):
+        monkeypatch.setenv("QUADMANIP_SPIN_US", bad)
+        with pytest.raises(ValueError, match="one number of microseconds"):
+            spin_ns_from_env()
