@@ -412,7 +412,8 @@ VARIANTS = {
     # plain rclpy: its default executor and publication, the recorder a DDS subscriber like any other,
     # the normal scheduling class (every other variant has the runner's default, QUADMANIP_RT_PRIORITY
     # auto: SCHED_FIFO in realtime where allowed)
-    "baseline": _variant("single", _A, False, QUADMANIP_RECORDER_TAP="0", QUADMANIP_RT_PRIORITY="off"),
+    "baseline": _variant("single", _A, False, QUADMANIP_RECORDER_TAP="0", QUADMANIP_RT_PRIORITY="off",
+                         QUADMANIP_SPIN_US="0"),
     "events": _variant("events", _A, False),
     "lean": _variant("lean", _A, False),
     "lean_sync": _variant("lean", _S, False),
@@ -421,6 +422,9 @@ VARIANTS = {
     "lean_local": _variant("lean", _S, True),
     "lean_local_async": _variant("lean", _A, True),
     "lean_local_spin": _variant("lean", _S, True, QUADMANIP_SPIN_US="1000"),
+    "lean_local_spin300": _variant("lean", _S, True, QUADMANIP_SPIN_US="300"),
+    # no polling in either clock (the runner's auto polls in lockstep where each node process has a CPU)
+    "lean_local_nospin": _variant("lean", _S, True, QUADMANIP_SPIN_US="0"),
     # polling in one role's processes only (runner.spin_plan): the plant's, or the controllers'
     "lean_local_spin_plant": _variant("lean", _S, True, QUADMANIP_SPIN_US="plant:1000"),
     "lean_local_spin_ctl": _variant("lean", _S, True, QUADMANIP_SPIN_US="controllers:1000"),
@@ -459,7 +463,8 @@ VARIANTS = {
     "lean_local_gcdefault": _variant("lean", _S, True, QUADMANIP_GC="default"),
 }
 BASELINE = "baseline"
-DEFAULT_VARIANTS = ("baseline", "events", "lean_sync", "lean_local", "lean_local_fifo", "lean_local_nolink", "lean_local_dds")
+DEFAULT_VARIANTS = ("baseline", "events", "lean_sync", "lean_local", "lean_local_nospin", "lean_local_fifo",
+                    "lean_local_nolink", "lean_local_dds")
 REALTIME_VARIANTS = ("baseline", "lean_local", "lean_local_nofifo", "lean_local_nolink", "lean_local_dds")
 SOAK_VARIANT = "lean_local"
 # loop hops: (name, from topic, to topic, tick offset of 'to' relative to 'from')

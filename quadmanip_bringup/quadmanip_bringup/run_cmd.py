@@ -150,10 +150,16 @@ def _run(args) -> int:
                 "real_time_factor": scenario.duration / res["wall_s"], "recorder": res["recorder"],
                 "domain_id": res["domain_id"], "killed": res["killed"],
                 # the loop processes' scheduling (QUADMANIP_RT_PRIORITY) and, where auto fell back, why
-                "rt_priority": res.get("rt_priority"), "rt_note": res.get("rt_note")}
+                "rt_priority": res.get("rt_priority"), "rt_note": res.get("rt_note"),
+                # the loop processes' poll budget [µs] per role (QUADMANIP_SPIN_US)
+                "spin_us": res.get("spin_us")}
         if res.get("rt_priority"):
             print(f"quadmanip run: the plant and controller loops ran in SCHED_FIFO {res['rt_priority']}",
                   file=sys.stderr)
+        polls = {r: us for r, us in (res.get("spin_us") or {}).items() if float(us) > 0}
+        if polls:
+            print("quadmanip run: the loops polled their inputs before sleeping (QUADMANIP_SPIN_US, µs): "
+                  + ", ".join(f"{r} {us}" for r, us in polls.items()), file=sys.stderr)
         for k in res["killed"]:
             print(f"quadmanip run: fault injected: killed '{k['process']}' at sim {k['at_s']:.2f} s", file=sys.stderr)
     info.update(scenario=scenario.name, duration=scenario.duration, seed=scenario.seed, sets=sets)

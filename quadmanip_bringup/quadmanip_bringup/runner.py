@@ -159,19 +159,31 @@ def cpu_plan(mode: str | None = None) -> dict[str, set] | None:
 
 ENV_SPIN_US = "QUADMANIP_SPIN_US"
 SPIN_ROLES = ("plant", "controllers")
+#: the poll budget [µs] ``auto`` gives every node process in lockstep when each has a CPU of its own
+#: (docs/performance.md, "Session 19": `aircraft` 2.39x -> 2.76x with recording, 2.85x -> 4.51x without)
+LOCKSTEP_SPIN_US = "300"
 
 
-def spin_plan(value: str | None = None) -> dict[str, str] | None:
-    """``QUADMANIP_SPIN_US`` -> {role: the value each node process of that role gets}, or None to
-    leave the variable to every process as it is. A number (µs, 0 = off) polls in every node process
-    (``quadmanip_ros.spin.LeanLoop.spin_ns``); ``plant:N``, ``controllers:N`` or both, comma-separated,
-    poll only in that role's processes (``plant``: the one with the plant; ``controllers``: every
-    other node process) and nowhere else. Why per role: docs/performance.md, "Session 19"."""
-    v = (os.environ.get(ENV_SPIN_US, "") if value is None else value).strip()
+def spin_plan(clock: str = "lockstep", processes: int = 2, cpus: int | None = None,
+              value: str | None = None) -> dict[str, str]:
+    """``QUADMANIP_SPIN_US`` -> {role: the poll budget [µs] its node processes get}
+    (``quadmanip_ros.spin.LeanLoop.spin_ns``: poll the loop's inputs for up to that long before a
+    blocking wait). ``auto`` (default, also unset or empty): :data:`LOCKSTEP_SPIN_US` everywhere in
+    lockstep when the deployment's ``processes`` node processes are no more than the ``cpus`` this
+    process may use (default: its affinity), else 0; 0 in realtime, where polling took the CPU the
+    other loop process and the recorder need (docs/performance.md, "Session 18"). A number: that
+    budget in every node process (0 = off). ``plant:N``, ``controllers:N`` or both, comma-separated:
+    that role's processes only (``plant``: the one with the plant; ``controllers``: every other node
+    process), 0 in the other. Why: docs/performance.md, "Session 19"."""
+    v = (os.environ.get(ENV_SPIN_US, "") if value is None else value).strip() or "auto"
+    if v == "auto":
+        if cpus is None:
+            cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        us = LOCKSTEP_SPIN_US if clock == "lockstep" and processes <= cpus else "0"
+        return {r: us for r in SPIN_ROLES}
     if ":" not in v:
-        if v:
-            _spin_us(v, v)
-        return None
+        _spin_us(v, v)
+        return {r: v for r in SPIN_ROLES}
     plan = {r: "0" for r in SPIN_ROLES}
     seen: set[str] = set()
     for part in v.split(","):
@@ -179,7 +191,7 @@ def spin_plan(value: str | None = None) -> dict[str, str] | None:
         role = role.strip()
         if not sep or role not in SPIN_ROLES or role in seen:
             raise RunError(f"{ENV_SPIN_US}={v!r}: each part must be plant:N or controllers:N (µs), once each, "
-                           "or the whole value one number for every node process")
+                           "or the whole value 'auto' or one number for every node process")
         seen.add(role)
         plan[role] = _spin_us(us.strip(), v)
     return plan
@@ -349,7 +361,7 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
         gcstats.policy_from_env()       # a bad QUADMANIP_GC fails here, not in every node process
     except gcstats.GcPolicyError as exc:
         raise RunError(str(exc)) from None
-    spins = spin_plan()                 # so does a bad QUADMANIP_SPIN_US
+    spins = spin_plan(clock, len(DEPLOYMENTS[deploy]))     # so does a bad QUADMANIP_SPIN_US
     if host is not None and kill:
         raise RunError("--kill with QUADMANIP_RECORDER_HOST=controllers: killing a node process would kill "
                        "the recorder it hosts and leave the bag unfinished; fault injection needs the "
@@ -486,8 +498,7 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
                 fds = (*fds, *link_fds[base])
             if fifo is not None:     # taken by the process as its loop starts (quadmanip_ros.rtsched)
                 p_env = {**p_env, ENV_LOOP_FIFO: str(fifo)}
-            if spins is not None:
-                p_env = {**p_env, ENV_SPIN_US: spins["plant" if "plant" in group else "controllers"]}
+            p_env = {**p_env, ENV_SPIN_US: spins["plant" if "plant" in group else "controllers"]}
             p = _start(name, cmd, p_env, logdir, cpus=plan.get("plant" if "plant" in group else "controllers"),
                        pass_fds=fds)
             if tap:
@@ -560,7 +571,7 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
         result = {"wall_s": wall, "recorder": summary, "domain_id": lease.domain_id, "bag": str(out),
                   "recorder_host": "+".join(DEPLOYMENTS[deploy][host]) if host is not None else None,
                   "killed": killed, "recorder_reserved": reserved if record else None,
-                  "rt_priority": fifo, "rt_note": rt_note, "scheduling": scheduling}
+                  "rt_priority": fifo, "rt_note": rt_note, "scheduling": scheduling, "spin_us": spins}
         faults = [ln for ln in plant_proc.log.read_text(errors="replace").splitlines() if ln.startswith("PLANT_FAULT ")]
         if faults:
             raise PlantFault(f"the plant reported a fault: {faults[-1][len('PLANT_FAULT '):]}; bag kept in {out}",

@@ -10,7 +10,7 @@ import json
 import pytest
 
 from quadmanip_bringup import bagdata as bd
-from quadmanip_bringup.runner import run_ros
+from quadmanip_bringup.runner import run_ros, spin_plan
 from quadmanip_bringup.scenario import load
 
 pytestmark = pytest.mark.ros
@@ -49,6 +49,10 @@ def test_aircraft_loop_goes_through_the_links_and_the_bag_is_the_same(tmp_path, 
     local = _lines(out, "LOCAL_DELIVERY")
     assert local[ctrl]["linked"] == {meas: 4} and local[plant]["linked"] == {cmd: 1}
     assert local[plant]["detached"] == 1             # the plant's DDS reader of the command
+    # the runner's default poll budget (QUADMANIP_SPIN_US auto: lockstep, a CPU per node process)
+    plan = spin_plan("lockstep", 2)
+    spin = _lines(out, "SPIN")
+    assert spin[plant]["us"] == float(plan["plant"]) and spin[ctrl]["us"] == float(plan["controllers"]), spin
 
     monkeypatch.setenv("QUADMANIP_LINKS", "0")
     ref = tmp_path / "dds"

@@ -1,9 +1,11 @@
 """The runner's placement options, without starting a graph."""
 from __future__ import annotations
 
+import os
+
 import pytest
 
-from quadmanip_bringup.runner import DEPLOYMENTS, RunError, _ros_arg, recorder_host, spin_plan
+from quadmanip_bringup.runner import DEPLOYMENTS, LOCKSTEP_SPIN_US, RunError, _ros_arg, recorder_host, spin_plan
 
 
 def test_the_recorder_has_its_own_process_by_default(monkeypatch):
@@ -53,24 +55,36 @@ def test_an_unknown_gc_policy_is_refused_before_anything_starts(tmp_path, monkey
     assert not (tmp_path / "bag").exists()
 
 
-def test_a_spin_number_goes_to_every_process_as_it_is(monkeypatch):
+def test_auto_polls_in_lockstep_only_where_each_node_process_has_a_cpu(monkeypatch):
     monkeypatch.delenv("QUADMANIP_SPIN_US", raising=False)
-    assert spin_plan() is None
-    assert spin_plan("") is None and spin_plan("0") is None and spin_plan("600") is None
-    assert spin_plan(" 250.5 ") is None
+    on = {"plant": LOCKSTEP_SPIN_US, "controllers": LOCKSTEP_SPIN_US}
+    off = {"plant": "0", "controllers": "0"}
+    assert spin_plan("lockstep", 2, 2) == on and spin_plan("lockstep", 1, 2) == on
+    assert spin_plan("lockstep", 5, 2) == off             # `processes` on 2 CPUs: the pollers would starve the rest
+    assert spin_plan("realtime", 2, 2) == off
+    for v in ("", " ", "auto"):
+        assert spin_plan("lockstep", 2, 4, v) == on and spin_plan("realtime", 1, 4, v) == off
+    cpus = len(os.sched_getaffinity(0))
+    assert spin_plan("lockstep", cpus) == on and spin_plan("lockstep", cpus + 1) == off
+
+
+def test_a_spin_number_goes_to_every_node_process_in_both_clocks():
+    for clock in ("lockstep", "realtime"):
+        assert spin_plan(clock, 5, 2, "0") == {"plant": "0", "controllers": "0"}
+        assert spin_plan(clock, 5, 2, " 250.5 ") == {"plant": "250.5", "controllers": "250.5"}
 
 
 def test_a_per_role_spin_polls_in_that_role_only_and_off_elsewhere():
-    assert spin_plan("controllers:600") == {"plant": "0", "controllers": "600"}
-    assert spin_plan("plant:400") == {"plant": "400", "controllers": "0"}
-    assert spin_plan("plant:400, controllers:600") == {"plant": "400", "controllers": "600"}
+    assert spin_plan(value="controllers:600") == {"plant": "0", "controllers": "600"}
+    assert spin_plan(value="plant:400") == {"plant": "400", "controllers": "0"}
+    assert spin_plan("realtime", value="plant:400, controllers:600") == {"plant": "400", "controllers": "600"}
 
 
 @pytest.mark.parametrize("bad", ["gpu:5", "controllers:x", "controllers:-1", "plant:1,plant:2", "controllers:",
-                                 "controllers:600,", "abc", "-5", "nan", "inf", "controllers:inf"])
+                                 "controllers:600,", "abc", "-5", "nan", "inf", "controllers:inf", "Auto"])
 def test_a_bad_spin_value_is_refused_with_the_grammar(bad):
     with pytest.raises(RunError, match="QUADMANIP_SPIN_US="):
-        spin_plan(bad)
+        spin_plan(value=bad)
 
 
 def test_a_bad_spin_value_is_refused_before_anything_starts(tmp_path, monkeypatch):
