@@ -198,12 +198,13 @@ def spin_plan(clock: str = "lockstep", processes: int = 2, cpus: int | None = No
 
 
 def _spin_us(us: str, whole: str) -> str:
+    from quadmanip_ros.link import spin_us
     try:
-        f = float(us)
-    except ValueError:
-        f = float("nan")
-    if not f >= 0.0 or f == float("inf"):
-        raise RunError(f"{ENV_SPIN_US}={whole!r}: {us!r} is not a number of microseconds >= 0")
+        if not us.strip():          # a role without its number ("controllers:"), not 0
+            raise ValueError("a role has no number of microseconds")
+        spin_us(us)
+    except ValueError as exc:
+        raise RunError(f"{ENV_SPIN_US}={whole!r}: {exc}") from None
     return us
 
 

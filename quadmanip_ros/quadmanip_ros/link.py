@@ -307,6 +307,19 @@ class Links:
         self.outs, self.ins = [], []
 
 
+def spin_us(text: str) -> float:
+    """A poll budget [µs] as ``QUADMANIP_SPIN_US`` gives it to one process: a finite number >= 0
+    (empty: 0). ValueError otherwise."""
+    t = text.strip()
+    try:
+        us = float(t) if t else 0.0
+    except ValueError:
+        us = float("nan")
+    if not 0.0 <= us < float("inf"):
+        raise ValueError(f"{text!r} is not a number of microseconds >= 0")
+    return us
+
+
 def wait_readable(fds: list[int], timeout_ns: int, spin_ns: int = 0) -> tuple[list[int], bool]:
     """The link pipes of ``fds`` that are readable within ``timeout_ns``, and whether a poll ran out.
 

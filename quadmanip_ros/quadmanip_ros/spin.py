@@ -43,7 +43,7 @@ from rclpy.task import Future
 from . import gcstats
 from .ddsgate import DdsGate
 from .ddsgate import enabled as gate_enabled
-from .link import Links, wait_readable
+from .link import Links, spin_us, wait_readable
 from .localbus import BACKGROUND_ATTR, LATEST_ONLY_ATTR, LocalBus, eligible_sub, type_name
 from .rtsched import enter_fifo, loop_fifo_from_env
 from .tap import RecordTap
@@ -354,15 +354,12 @@ def spin_ns_from_env() -> int:
     """The lean loop's poll budget [ns] from ``QUADMANIP_SPIN_US`` (µs; unset or empty: 0, off). A
     per-role value (``controllers:600``) is for the runner, which gives each node process its
     number (``quadmanip_bringup.runner.spin_plan``); a process started by hand needs the number."""
-    v = os.environ.get("QUADMANIP_SPIN_US", "").strip()
+    v = os.environ.get("QUADMANIP_SPIN_US", "")
     try:
-        us = float(v) if v else 0.0
+        return int(spin_us(v) * 1e3)
     except ValueError:
-        us = float("nan")
-    if not us >= 0.0 or us == float("inf"):
         raise ValueError(f"QUADMANIP_SPIN_US={v!r}: a node process needs one number of microseconds >= 0 "
-                         "(per-role values such as controllers:600 are for the runner)")
-    return int(us * 1e3)
+                         "(per-role values such as controllers:600 are for the runner)") from None
 
 
 class LeanLoop:

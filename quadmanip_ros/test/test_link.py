@@ -258,3 +258,11 @@ def test_the_lean_loops_poll_budget_comes_from_one_number(monkeypatch):
         monkeypatch.setenv("QUADMANIP_SPIN_US", bad)
         with pytest.raises(ValueError, match="one number of microseconds"):
             spin_ns_from_env()
+
+
+def test_spin_us_takes_a_finite_number_of_microseconds():
+    from quadmanip_ros.link import spin_us
+    assert spin_us("") == 0.0 and spin_us(" 300 ") == 300.0 and spin_us("0.5") == 0.5
+    for bad in ("-1", "nan", "inf", "-inf", "x", "plant:3"):
+        with pytest.raises(ValueError, match="not a number of microseconds"):
+            spin_us(bad)
