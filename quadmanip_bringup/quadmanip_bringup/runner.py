@@ -499,9 +499,9 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
                 fds = (*fds, *link_fds[base])
             if fifo is not None:     # taken by the process as its loop starts (quadmanip_ros.rtsched)
                 p_env = {**p_env, ENV_LOOP_FIFO: str(fifo)}
-            p_env = {**p_env, ENV_SPIN_US: spins["plant" if "plant" in group else "controllers"]}
-            p = _start(name, cmd, p_env, logdir, cpus=plan.get("plant" if "plant" in group else "controllers"),
-                       pass_fds=fds)
+            role = "plant" if "plant" in group else "controllers"
+            p_env = {**p_env, ENV_SPIN_US: spins[role]}
+            p = _start(name, cmd, p_env, logdir, cpus=plan.get(role), pass_fds=fds)
             if tap:
                 close_fd(pipes[i][1])
             for fd in link_fds.get(base, ()):

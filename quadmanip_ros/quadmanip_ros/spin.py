@@ -392,7 +392,8 @@ class LeanLoop:
         self.bus = LocalBus(defer_dds=local_defer_enabled(), detach=local_detach_enabled(),
                             background=local_background_enabled(),
                             linked=self.links.served if self.links is not None else None) if local else None
-        # Busy-poll for up to spin_ns before a blocking wait (QUADMANIP_SPIN_US, default 0 = off): the
+        # Busy-poll for up to spin_ns before a blocking wait (QUADMANIP_SPIN_US; unset here = 0, off; the
+        # runner's auto sets 300 µs in lockstep where each node process has a CPU, runner.spin_plan): the
         # rcl wait, or the link pipes' select (link.wait_readable). On a VM whose idle vCPUs halt, the
         # first DDS call after a blocking wait costs several times a warm one (docs/performance.md,
         # "Wake-ups"), and a woken thread can wait ~1 ms for its vCPU ("Session 18"); polling keeps
