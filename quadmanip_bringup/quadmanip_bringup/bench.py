@@ -428,6 +428,9 @@ VARIANTS = {
     # polling in one role's processes only (runner.spin_plan): the plant's, or the controllers'
     "lean_local_spin_plant": _variant("lean", _S, True, QUADMANIP_SPIN_US="plant:1000"),
     "lean_local_spin_ctl": _variant("lean", _S, True, QUADMANIP_SPIN_US="controllers:1000"),
+    # polling around the time the next input is due instead of right after a turn (link.ArrivalClock)
+    "lean_local_due300": _variant("lean", _S, True, QUADMANIP_SPIN_US="300", QUADMANIP_SPIN_WHEN="due"),
+    "lean_local_due500": _variant("lean", _S, True, QUADMANIP_SPIN_US="500", QUADMANIP_SPIN_WHEN="due"),
     "lean_local_nice": _variant("lean", _S, True, QUADMANIP_RECORDER_NICE="10"),
     "lean_local_wake0": _variant("lean", _S, True, QUADMANIP_RECORDER_WAKE_PERIOD="0"),
     "lean_local_nodefer": _variant("lean", _S, True, QUADMANIP_LOCAL_DEFER="0"),

@@ -363,6 +363,11 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
     except gcstats.GcPolicyError as exc:
         raise RunError(str(exc)) from None
     spins = spin_plan(clock, len(DEPLOYMENTS[deploy]))     # so does a bad QUADMANIP_SPIN_US
+    try:
+        from quadmanip_ros.link import spin_when_from_env
+        spin_when = spin_when_from_env()                    # and a bad QUADMANIP_SPIN_WHEN
+    except ValueError as exc:
+        raise RunError(str(exc)) from None
     if host is not None and kill:
         raise RunError("--kill with QUADMANIP_RECORDER_HOST=controllers: killing a node process would kill "
                        "the recorder it hosts and leave the bag unfinished; fault injection needs the "
@@ -572,7 +577,8 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
         result = {"wall_s": wall, "recorder": summary, "domain_id": lease.domain_id, "bag": str(out),
                   "recorder_host": "+".join(DEPLOYMENTS[deploy][host]) if host is not None else None,
                   "killed": killed, "recorder_reserved": reserved if record else None,
-                  "rt_priority": fifo, "rt_note": rt_note, "scheduling": scheduling, "spin_us": spins}
+                  "rt_priority": fifo, "rt_note": rt_note, "scheduling": scheduling, "spin_us": spins,
+                  "spin_when": spin_when}
         faults = [ln for ln in plant_proc.log.read_text(errors="replace").splitlines() if ln.startswith("PLANT_FAULT ")]
         if faults:
             raise PlantFault(f"the plant reported a fault: {faults[-1][len('PLANT_FAULT '):]}; bag kept in {out}",

@@ -94,3 +94,12 @@ def test_a_bad_spin_value_is_refused_before_anything_starts(tmp_path, monkeypatc
     with pytest.raises(RunError, match="plant:N or controllers:N"):
         run_ros(load("paper", ["duration=1"]), tmp_path / "bag")
     assert not (tmp_path / "bag").exists()
+
+
+def test_a_bad_spin_when_is_refused_before_anything_starts(tmp_path, monkeypatch):
+    from quadmanip_bringup.runner import run_ros
+    from quadmanip_bringup.scenario import load
+    monkeypatch.setenv("QUADMANIP_SPIN_WHEN", "later")
+    with pytest.raises(RunError, match="QUADMANIP_SPIN_WHEN='later': must be one of now, due"):
+        run_ros(load("paper", ["duration=1"]), tmp_path / "bag")
+    assert not (tmp_path / "bag").exists()

@@ -320,18 +320,44 @@ def spin_us(text: str) -> float:
     return us
 
 
-def wait_readable(fds: list[int], timeout_ns: int, spin_ns: int = 0) -> tuple[list[int], bool]:
-    """The link pipes of ``fds`` that are readable within ``timeout_ns``, and whether a poll ran out.
+SPIN_WHEN = ("now", "due")
 
-    With ``spin_ns`` > 0 it first polls (zero-timeout ``select``) for up to ``spin_ns`` (never
-    longer than ``timeout_ns``) before it blocks for the rest. On a VM whose idle vCPUs halt, a
-    thread woken from a blocking wait can wait ~1 ms for its vCPU (docs/performance.md, "Session 18");
-    a polling thread does not sleep. Returns ([], False) at once for no fds."""
+
+def spin_when_from_env() -> str:
+    """When ``quadmanip_ros.spin.LeanLoop``'s poll runs, from ``QUADMANIP_SPIN_WHEN``: ``now`` (unset or empty; right
+    after a turn, as long as the poll budget lasts) or ``due`` (around the time the next input is
+    due: the earliest timer, or the next tick's link frames as :class:`ArrivalClock`
+    predicts them; half the budget before, half after)."""
+    v = os.environ.get("QUADMANIP_SPIN_WHEN", "").strip() or "now"
+    if v not in SPIN_WHEN:
+        raise ValueError(f"QUADMANIP_SPIN_WHEN={v!r}: must be one of {', '.join(SPIN_WHEN)}")
+    return v
+
+
+def wait_readable(fds: list[int], timeout_ns: int, spin_ns: int = 0, poll_in_ns: int = 0) -> tuple[list[int], bool]:
+    """The link pipes of ``fds`` that are readable within ``timeout_ns``, and whether a poll ran out
+    (ended without input, so that a blocking wait followed).
+
+    With ``spin_ns`` > 0 it polls (zero-timeout ``select``) for up to ``spin_ns`` (never past
+    ``timeout_ns``) before it blocks for the rest. On a VM whose idle vCPUs halt, a thread woken from
+    a blocking wait can wait ~1 ms for its vCPU (docs/performance.md, "Session 18"); a polling
+    thread does not sleep. ``poll_in_ns`` > 0 defers the poll: it first blocks for up to that long
+    (what comes meanwhile is returned at once), so that the poll covers the time the next input is
+    due (:class:`ArrivalClock`) instead of the time right after the last one. Returns ([], False)
+    at once for no fds."""
     if not fds:
         return [], False
     if spin_ns > 0 and timeout_ns > 0:
         pc = time.perf_counter_ns
         start = pc()
+        if poll_in_ns > 0:
+            first = min(poll_in_ns, timeout_ns)
+            ready = select.select(fds, [], [], first / 1e9)[0]
+            if ready or first >= timeout_ns:
+                return ready, False
+            now = pc()
+            timeout_ns = max(0, timeout_ns - (now - start))
+            start = now
         end = start + min(spin_ns, timeout_ns)
         while True:
             ready = select.select(fds, [], [], 0)[0]
@@ -340,9 +366,58 @@ def wait_readable(fds: list[int], timeout_ns: int, spin_ns: int = 0) -> tuple[li
             now = pc()
             if now >= end:
                 break
-        timeout_ns = max(0, timeout_ns - (now - start))
+        timeout_ns = timeout_ns - (now - start)
+        if timeout_ns <= 0:         # the poll used the whole timeout: nothing blocked
+            return [], False
         return select.select(fds, [], [], timeout_ns / 1e9)[0], True
     return select.select(fds, [], [], timeout_ns / 1e9)[0], False
+
+
+class ArrivalClock:
+    """When the next tick's input is due, from when the last ones came [perf_counter ns].
+
+    A loop fed at a steady rate (realtime: the plant's 1 kHz timer, and the controllers' answers to
+    it) gets its input in bursts (one tick's topics), a period apart. :meth:`arrived` is told when
+    a wait returned input; a return within ``burst_ns`` of the burst's first is the same burst. The
+    period is a running mean of the bursts' spacing (1/8 of each new gap), and gaps outside half
+    to twice it (a tick lost or late, a pause) are not averaged in, unless ``RESET_AFTER`` come in a
+    row: then the rate has changed and the last gap is the period. :meth:`due` is the first burst's
+    time plus the period, or None while no period is known or the input is a whole period overdue."""
+
+    RESET_AFTER = 8
+
+    def __init__(self, burst_ns: int = 200_000):
+        self.burst_ns = burst_ns
+        self.last: int | None = None        # the last burst's first arrival
+        self.period: float | None = None    # ns
+        self._odd = 0
+
+    def arrived(self, t_ns: int) -> None:
+        last = self.last
+        if last is None:
+            self.last = t_ns
+            return
+        gap = t_ns - last
+        if gap < self.burst_ns:
+            return
+        self.last = t_ns
+        p = self.period
+        if p is None:
+            self.period = float(gap)
+        elif 0.5 * p <= gap <= 2.0 * p:
+            self.period = p + (gap - p) / 8.0
+            self._odd = 0
+        else:
+            self._odd += 1
+            if self._odd >= self.RESET_AFTER:
+                self.period = float(gap)
+                self._odd = 0
+
+    def due(self, now_ns: int) -> int | None:
+        if self.period is None or self.last is None:
+            return None
+        due = self.last + int(self.period)
+        return due if now_ns < due + self.period else None
 
 
 def make_links(names: list[str], block_s: float) -> tuple[dict[str, dict[str, str]], dict[str, tuple[int, ...]], list[int]]:

@@ -43,7 +43,7 @@ from rclpy.task import Future
 from . import gcstats
 from .ddsgate import DdsGate
 from .ddsgate import enabled as gate_enabled
-from .link import Links, spin_us, wait_readable
+from .link import ArrivalClock, Links, spin_us, spin_when_from_env, wait_readable
 from .localbus import BACKGROUND_ATTR, LATEST_ONLY_ATTR, LocalBus, eligible_sub, type_name
 from .rtsched import enter_fifo, loop_fifo_from_env
 from .tap import RecordTap
@@ -284,8 +284,13 @@ def run_nodes(factories: Sequence[Callable], args: list[str] | None = None, exec
                                                  for t, c in published.items() if c[0]}), flush=True)
         if loop is not None:
             print("EXECUTOR_STATS " + json.dumps(loop.stats_us()), flush=True)
-            # the poll budget this process had (QUADMANIP_SPIN_US) and how often a poll ran out
-            print("SPIN " + json.dumps({"us": loop.spin_ns / 1e3, "ran_out": loop.spin_misses}), flush=True)
+            # the poll budget this process had (QUADMANIP_SPIN_US), how often a poll ran out, when it
+            # polled (QUADMANIP_SPIN_WHEN) and, polling when due, the input period it found [µs]
+            arr = loop.arrivals
+            print("SPIN " + json.dumps({"us": loop.spin_ns / 1e3, "ran_out": loop.spin_misses,
+                                        "when": "due" if arr is not None else "now",
+                                        "period_us": round(arr.period / 1e3, 1) if arr is not None and arr.period else None}),
+                  flush=True)
             if loop.bus is not None:
                 print("LOCAL_DELIVERY " + json.dumps(loop.bus.describe()), flush=True)
     finally:
@@ -400,6 +405,9 @@ class LeanLoop:
         # the thread warm while the next message is due soon, at the price of the CPU spent polling.
         self.spin_ns = spin_ns_from_env()
         self.spin_misses = 0
+        # QUADMANIP_SPIN_WHEN=due: poll around the time the next input is due (with links only), so
+        # that a loop fed at a steady rate (realtime) polls a fraction of each period, not all of it
+        self.arrivals = ArrivalClock() if self.spin_ns and spin_when_from_env() == "due" else None
         self.slow_period_ns = int(slow_period_s * 1e9)
         self.stats: dict[str, list] = {}
         self._stack = None
@@ -491,12 +499,22 @@ class LeanLoop:
             if links.pending:
                 ready = fds
             else:
+                poll_in = 0
                 if timeout_ns:
                     wait = self._timer_wait_ns()
-                    self._timers_due = pc() + wait
-                    timeout_ns = max(0, min(timeout_ns, wait, self._next_rcl_poll - pc()))
-                ready, spun_out = wait_readable(fds, timeout_ns, self.spin_ns)
+                    now = pc()
+                    self._timers_due = now + wait
+                    timeout_ns = max(0, min(timeout_ns, wait, self._next_rcl_poll - now))
+                    arrivals = self.arrivals
+                    if arrivals is not None:        # poll around the earliest of the timer and the frames
+                        due = arrivals.due(now)
+                        if due is None or due > self._timers_due:
+                            due = self._timers_due
+                        poll_in = max(0, due - now - self.spin_ns // 2)
+                ready, spun_out = wait_readable(fds, timeout_ns, self.spin_ns, poll_in)
                 self.spin_misses += spun_out
+                if ready and self.arrivals is not None:
+                    self.arrivals.arrived(pc())
             if ready or links.pending:
                 self._deliver_links(ready)
                 if self.ex.stale:

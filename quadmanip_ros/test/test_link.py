@@ -231,7 +231,8 @@ def test_wait_readable_blocks_polls_and_reports_a_poll_that_ran_out():
         assert wait_readable([], 10_000_000, 1_000_000) == ([], False)
         assert wait_readable([r], 20_000_000, 0) == ([], False)            # blocking, nothing came
         assert wait_readable([r], 20_000_000, 5_000_000) == ([], True)     # polled 5 ms, then blocked
-        assert wait_readable([r], 20_000_000, 50_000_000) == ([], True)    # the poll never outlasts the timeout
+        # the poll never outlasts the timeout; it did not run out, as no blocking wait followed it
+        assert wait_readable([r], 20_000_000, 50_000_000) == ([], False)
         os.write(w, b"x")
         assert wait_readable([r], 20_000_000, 0) == ([r], False)
         assert wait_readable([r], 20_000_000, 5_000_000) == ([r], False)
@@ -245,6 +246,81 @@ def test_wait_readable_blocks_polls_and_reports_a_poll_that_ran_out():
     finally:
         os.close(r)
         os.close(w)
+
+
+def test_a_deferred_poll_blocks_first_and_returns_what_came_meanwhile():
+    """poll_in_ns: the wait blocks that long before it polls. Input that comes while it blocks comes
+    back at once (no poll ran out); input that comes in the poll is taken by the poll; nothing at all
+    ends empty after the timeout, the poll counted as run out only if a blocking wait followed it."""
+    import threading
+
+    from quadmanip_ros.link import wait_readable
+
+    r, w = os.pipe()
+    try:
+        assert wait_readable([r], 30_000_000, 5_000_000, 10_000_000) == ([], True)
+        assert wait_readable([r], 30_000_000, 50_000_000, 10_000_000) == ([], False)  # polled to the timeout
+        assert wait_readable([r], 10_000_000, 5_000_000, 40_000_000) == ([], False)   # blocked to the timeout
+        writer = threading.Timer(0.01, os.write, (w, b"a"))     # comes while it blocks (up to 2 s)
+        writer.start()
+        try:
+            assert wait_readable([r], 5_000_000_000, 1_000_000, 2_000_000_000) == ([r], False)
+        finally:
+            writer.join()
+        os.read(r, 1)
+        writer = threading.Timer(0.02, os.write, (w, b"b"))     # comes while it polls (from 1 ms, up to 2 s)
+        writer.start()
+        try:
+            assert wait_readable([r], 5_000_000_000, 2_000_000_000, 1_000_000) == ([r], False)
+        finally:
+            writer.join()
+    finally:
+        os.close(r)
+        os.close(w)
+
+
+def test_the_arrival_clock_predicts_the_next_burst_a_period_after_the_last():
+    """ArrivalClock: bursts a steady period apart give that period; the frames within a burst and a
+    gap that is a lost tick or a pause do not move it; a lasting change of rate does, after
+    RESET_AFTER odd gaps; an input a whole period overdue has no prediction."""
+    from quadmanip_ros.link import ArrivalClock
+
+    c = ArrivalClock(burst_ns=200_000)
+    assert c.due(0) is None
+    t = 1_000_000
+    for k in range(20):
+        c.arrived(t + k * 1_000_000)
+        c.arrived(t + k * 1_000_000 + 50_000)          # the rest of the tick's burst
+    last = t + 19 * 1_000_000
+    assert c.period == pytest.approx(1_000_000)
+    assert c.due(last + 10) == last + 1_000_000
+    assert c.due(last + 1_999_999) == last + 1_000_000
+    assert c.due(last + 2_000_000) is None               # a whole period overdue: no prediction
+    c.arrived(last + 3_000_000)                          # two ticks lost: not averaged in
+    assert c.period == pytest.approx(1_000_000)
+    c.arrived(last + 4_100_000)                          # a late one moves the mean by 1/8 of its error
+    assert c.period == pytest.approx(1_000_000 + 100_000 / 8)
+    now = last + 4_100_000
+    for k in range(1, ArrivalClock.RESET_AFTER + 1):     # the rate goes to 250 Hz for good
+        c.arrived(now + k * 4_000_000)
+    assert c.period == pytest.approx(4_000_000)
+    jitter = ArrivalClock(burst_ns=200_000)               # jitter around a 1 ms period averages out
+    for k, dt in enumerate([0, 40_000, -30_000, 10_000, -20_000] * 8):
+        jitter.arrived(k * 1_000_000 + dt)
+    assert abs(jitter.period - 1_000_000) < 20_000
+
+
+def test_when_the_lean_loop_polls_comes_from_the_environment(monkeypatch):
+    from quadmanip_ros.link import spin_when_from_env
+    monkeypatch.delenv("QUADMANIP_SPIN_WHEN", raising=False)
+    assert spin_when_from_env() == "now"
+    for v, want in (("", "now"), (" due ", "due"), ("now", "now")):
+        monkeypatch.setenv("QUADMANIP_SPIN_WHEN", v)
+        assert spin_when_from_env() == want
+    for bad in ("Due", "later", "1"):
+        monkeypatch.setenv("QUADMANIP_SPIN_WHEN", bad)
+        with pytest.raises(ValueError, match="must be one of now, due"):
+            spin_when_from_env()
 
 
 def test_the_lean_loops_poll_budget_comes_from_one_number(monkeypatch):
