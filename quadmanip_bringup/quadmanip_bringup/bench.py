@@ -35,6 +35,7 @@ import tempfile
 import time
 from typing import Any, Callable
 
+from . import wakeprobe
 from .isolation import restore_environ
 from .scenario import ScenarioError, load
 
@@ -428,6 +429,7 @@ VARIANTS = {
     # polling in one role's processes only (runner.spin_plan): the plant's, or the controllers'
     "lean_local_spin_plant": _variant("lean", _S, True, QUADMANIP_SPIN_US="plant:1000"),
     "lean_local_spin_ctl": _variant("lean", _S, True, QUADMANIP_SPIN_US="controllers:1000"),
+    "lean_local_spin_plant300": _variant("lean", _S, True, QUADMANIP_SPIN_US="plant:300"),
     # polling around the time the next input is due instead of right after a turn (link.ArrivalClock)
     "lean_local_due300": _variant("lean", _S, True, QUADMANIP_SPIN_US="300", QUADMANIP_SPIN_WHEN="due"),
     "lean_local_due500": _variant("lean", _S, True, QUADMANIP_SPIN_US="500", QUADMANIP_SPIN_WHEN="due"),
@@ -777,6 +779,9 @@ def run_bench(quick: bool = False, deploys=DEPLOY_ORDER, engine_duration: float 
             result["lockstep"] = lock
         if realtime_variants:
             sc_rt = load(scenario_name, [f"duration={realtime_duration}"])
+            probe_s = 1.0 if quick else 3.0
+            log(f"bench: wake-up probe ({probe_s:g} s each: sleep, lead, spin)")
+            result["machine"]["wake"] = wakeprobe.probe(probe_s)
             result["realtime"] = {}
             for v in realtime_variants:
                 log(f"bench: realtime aircraft, recorder on, {v} ({realtime_duration:g} s)")
@@ -878,6 +883,9 @@ def _realtime_md(r: dict[str, Any], key: str, label: str) -> list[str]:
                   "written to the bag, 1 kHz topics.", "",
                   "Steal: share of the machine's CPU time its hypervisor gave to others during the loop "
                   "(misses follow it: docs/performance.md, \"Session 19\").", "",
+                  *([wakeprobe.describe(r["machine"]["wake"]) + " The spin case's tail is a floor under the "
+                     "misses that no scheduling inside this guest can go under (docs/performance.md, \"Session 20\").", ""]
+                    if key == "realtime" and (r.get("machine") or {}).get("wake") else []),
                   "| variant | ticks | missed | latency p50 | p99 | max | timer period p99 | plant µs/tick p50 "
                   "| lost | CPU (cores) | steal | target |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for v, run in rts.items():
