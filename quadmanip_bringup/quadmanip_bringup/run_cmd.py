@@ -151,14 +151,17 @@ def _run(args) -> int:
                 "domain_id": res["domain_id"], "killed": res["killed"],
                 # the loop processes' scheduling (QUADMANIP_RT_PRIORITY) and, where auto fell back, why
                 "rt_priority": res.get("rt_priority"), "rt_note": res.get("rt_note"),
-                # the loop processes' poll budget [µs] per role (QUADMANIP_SPIN_US)
-                "spin_us": res.get("spin_us")}
+                # the loop processes' poll budget [µs] per role (QUADMANIP_SPIN_US) and when they
+                # polled (QUADMANIP_SPIN_WHEN: now, after a turn; due, around the next input)
+                "spin_us": res.get("spin_us"), "spin_when": res.get("spin_when")}
         if res.get("rt_priority"):
             print(f"quadmanip run: the plant and controller loops ran in SCHED_FIFO {res['rt_priority']}",
                   file=sys.stderr)
         polls = {r: us for r, us in (res.get("spin_us") or {}).items() if float(us) > 0}
         if polls:
-            print("quadmanip run: the loops polled their inputs before sleeping (QUADMANIP_SPIN_US, µs): "
+            when = (" around the time the next input was due (QUADMANIP_SPIN_WHEN=due)"
+                    if res.get("spin_when") == "due" else " before sleeping")
+            print(f"quadmanip run: the loops polled their inputs{when} (QUADMANIP_SPIN_US, µs): "
                   + ", ".join(f"{r} {us}" for r, us in polls.items()), file=sys.stderr)
         for k in res["killed"]:
             print(f"quadmanip run: fault injected: killed '{k['process']}' at sim {k['at_s']:.2f} s", file=sys.stderr)

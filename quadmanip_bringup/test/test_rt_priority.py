@@ -137,3 +137,29 @@ def test_quadmanip_run_says_how_the_loop_ran_and_keeps_it_in_run_json(tmp_path):
     else:
         assert info["rt_priority"] is None and "not permitted here" in info["rt_note"]
         assert "note: the node processes run in the normal scheduling class" in r.stderr
+
+
+@pytest.mark.ros
+def test_quadmanip_run_polls_when_due_in_every_loop_process_and_says_so(tmp_path):
+    """QUADMANIP_SPIN_US + QUADMANIP_SPIN_WHEN=due reach each node process (its SPIN line at the end),
+    the run says how its loops polled, and run.json keeps it."""
+    import os
+    import sys
+    env = {**os.environ, "QUADMANIP_SPIN_US": "200", "QUADMANIP_SPIN_WHEN": "due"}
+    out = tmp_path / "bag"
+    r = subprocess.run([sys.executable, "-m", "quadmanip_bringup.cli", "run", "--clock", "realtime",
+                        "--duration", "0.5", "--no-report", "--out", str(out)],
+                       capture_output=True, text=True, timeout=300, env=env, start_new_session=True)
+    assert r.returncode == 0, r.stderr[-3000:]
+    info = json.loads((out / "run.json").read_text())
+    assert info["spin_us"] == {"plant": "200", "controllers": "200"} and info["spin_when"] == "due"
+    assert "polled their inputs around the time the next input was due" in r.stderr
+    spins = {}
+    for log in (out / "logs").glob("*.log"):
+        for line in log.read_text(errors="replace").splitlines():
+            if line.startswith("SPIN "):
+                spins[log.stem] = json.loads(line[len("SPIN "):])
+    assert set(spins) == {"plant", "impedance+dob+ftrls+reference"}, spins
+    for s in spins.values():
+        assert s["us"] == 200.0 and s["when"] == "due"
+        assert s["period_us"] is not None and 500 < s["period_us"] < 2000, s   # the 1 kHz ticks found
