@@ -470,7 +470,7 @@ VARIANTS = {
 BASELINE = "baseline"
 DEFAULT_VARIANTS = ("baseline", "events", "lean_sync", "lean_local", "lean_local_nospin", "lean_local_fifo",
                     "lean_local_nolink", "lean_local_dds")
-REALTIME_VARIANTS = ("baseline", "lean_local", "lean_local_nofifo", "lean_local_nolink", "lean_local_dds")
+REALTIME_VARIANTS = ("baseline", "lean_local", "lean_local_due300", "lean_local_nofifo", "lean_local_nolink", "lean_local_dds")
 SOAK_VARIANT = "lean_local"
 # loop hops: (name, from topic, to topic, tick offset of 'to' relative to 'from')
 HOPS = (("impedance: measurement -> joint_accel_cmd", "/quadmanip/sim/measurement",
