@@ -1,7 +1,8 @@
 """``QUADMANIP_RT_PRIORITY``: the loop's node processes in SCHED_FIFO (quadmanip_bringup.runner).
 The values it takes, the clear error where the machine does not allow it, and, in a real run, that
 every thread of the plant and of the flight computer runs SCHED_FIFO at that priority (Fast DDS's
-threads inherit it) while the recorder stays in the normal class."""
+threads inherit it) while the recorder stays in the normal class. Also how the loops poll
+(QUADMANIP_SPIN_US, QUADMANIP_SPIN_WHEN) as a real run reports it."""
 from __future__ import annotations
 
 import json
@@ -119,18 +120,22 @@ def test_a_run_with_the_loop_in_sched_fifo(tmp_path, monkeypatch):
     assert all("SCHED_FIFO" not in s["policy"] for s in res["scheduling"].values()), res["scheduling"]
 
 
+def _quadmanip_run_realtime(out, env: dict, duration: float) -> tuple[subprocess.CompletedProcess, dict]:
+    """``quadmanip run --clock realtime`` in a child with ``env``; it must succeed. (result, run.json)."""
+    import sys
+    r = subprocess.run([sys.executable, "-m", "quadmanip_bringup.cli", "run", "--clock", "realtime",
+                        "--duration", f"{duration:g}", "--no-report", "--out", str(out)],
+                       capture_output=True, text=True, timeout=300, env=env, start_new_session=True)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return r, json.loads((out / "run.json").read_text())
+
+
 @pytest.mark.ros
 def test_quadmanip_run_says_how_the_loop_ran_and_keeps_it_in_run_json(tmp_path):
     import os
-    import sys
     allowed = _fifo_allowed()
     env = {k: v for k, v in os.environ.items() if k != "QUADMANIP_RT_PRIORITY"}
-    out = tmp_path / "bag"
-    r = subprocess.run([sys.executable, "-m", "quadmanip_bringup.cli", "run", "--clock", "realtime",
-                        "--duration", "0.3", "--no-report", "--out", str(out)],
-                       capture_output=True, text=True, timeout=300, env=env, start_new_session=True)
-    assert r.returncode == 0, r.stderr[-3000:]
-    info = json.loads((out / "run.json").read_text())
+    r, info = _quadmanip_run_realtime(tmp_path / "bag", env, 0.3)
     if allowed:
         assert info["rt_priority"] == 50 and info["rt_note"] is None
         assert "the plant and controller loops ran in SCHED_FIFO 50" in r.stderr
@@ -144,14 +149,9 @@ def test_quadmanip_run_polls_when_due_in_every_loop_process_and_says_so(tmp_path
     """QUADMANIP_SPIN_US + QUADMANIP_SPIN_WHEN=due reach each node process (its SPIN line at the end),
     the run says how its loops polled, and run.json keeps it."""
     import os
-    import sys
     env = {**os.environ, "QUADMANIP_SPIN_US": "200", "QUADMANIP_SPIN_WHEN": "due"}
     out = tmp_path / "bag"
-    r = subprocess.run([sys.executable, "-m", "quadmanip_bringup.cli", "run", "--clock", "realtime",
-                        "--duration", "0.5", "--no-report", "--out", str(out)],
-                       capture_output=True, text=True, timeout=300, env=env, start_new_session=True)
-    assert r.returncode == 0, r.stderr[-3000:]
-    info = json.loads((out / "run.json").read_text())
+    r, info = _quadmanip_run_realtime(out, env, 0.5)
     assert info["spin_us"] == {"plant": "200", "controllers": "200"} and info["spin_when"] == "due"
     assert "polled their inputs around the time the next input was due" in r.stderr
     spins = {}
