@@ -791,6 +791,8 @@ def run_bench(quick: bool = False, deploys=DEPLOY_ORDER, engine_duration: float 
                 for v in realtime_variants:
                     log(f"bench: realtime aircraft, recorder off, {v} ({realtime_duration:g} s)")
                     result["realtime_no_record"][v] = ros_run(sc_rt, "aircraft", work, False, v, clock="realtime")
+            log(f"bench: wake-up probe again, after the realtime runs ({probe_s:g} s each)")
+            result["machine"]["wake_after"] = wakeprobe.probe(probe_s)     # the floor moves: bracket the runs
         if soak_duration:
             sc_soak = load(scenario_name, [f"duration={soak_duration}"])
             log(f"bench: soak, {soak_clock} aircraft, recorder on, {SOAK_VARIANT} ({soak_duration:g} s sim)")
@@ -883,8 +885,11 @@ def _realtime_md(r: dict[str, Any], key: str, label: str) -> list[str]:
                   "written to the bag, 1 kHz topics.", "",
                   "Steal: share of the machine's CPU time its hypervisor gave to others during the loop "
                   "(misses follow it: docs/performance.md, \"Session 19\").", "",
-                  *([wakeprobe.describe(r["machine"]["wake"]) + " The spin case's tail is a floor under the "
-                     "misses that no scheduling inside this guest can go under (docs/performance.md, \"Session 20\").", ""]
+                  *([wakeprobe.describe(r["machine"]["wake"], "before the realtime runs")
+                     + (" " + wakeprobe.describe(r["machine"]["wake_after"], "after them")
+                        if r["machine"].get("wake_after") else "")
+                     + " The spin case's tail is a floor under the misses that no scheduling inside this "
+                     "guest can go under (docs/performance.md, \"Session 20\").", ""]
                     if key == "realtime" and (r.get("machine") or {}).get("wake") else []),
                   "| variant | ticks | missed | latency p50 | p99 | max | timer period p99 | plant µs/tick p50 "
                   "| lost | CPU (cores) | steal | target |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]

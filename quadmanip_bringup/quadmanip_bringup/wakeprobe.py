@@ -107,8 +107,8 @@ def probe(duration_s: float = 3.0, period_ns: int = 1_000_000, lead_ns: int = 30
     return out
 
 
-def describe(p: dict[str, Any]) -> str:
-    """One Markdown line of a :func:`probe` result."""
+def describe(p: dict[str, Any], when: str = "") -> str:
+    """One Markdown sentence of a :func:`probe` result (``when``: e.g. "before the realtime runs")."""
     parts = []
     for case in CASES:
         c = p.get(case)
@@ -119,5 +119,5 @@ def describe(p: dict[str, Any]) -> str:
         parts.append(f"{label}: p50 {c['p50_us']:.0f}, p99 {c['p99_us']:.0f}, max {c['max_us']:.0f} µs, "
                      f"late > 500 µs {100 * c['over_500us']:.2f} %"
                      + (f", steal {st:.2f} %" if st is not None else ""))
-    return (f"Wake-up probe ({p['duration_s']:g} s of {p['period_us']:g} µs periods each, the bench process alone; "
-            "lateness after the deadline): " + "; ".join(parts) + ".")
+    return (f"Wake-up probe{' ' + when if when else ''} ({p['duration_s']:g} s of {p['period_us']:g} µs periods "
+            "each, the bench process alone; lateness after the deadline): " + "; ".join(parts) + ".")

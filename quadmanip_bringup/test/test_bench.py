@@ -22,7 +22,8 @@ def test_core_timings_and_result_files(tmp_path):
     engine = bench.engine_rtf(sc, True, tmp_path)
     assert engine["sim_s"] == 0.05 and engine["real_time_factor"] > 0 and engine["messages"] >= 500
     r = {"schema": bench.SCHEMA, "created_utc": "now", "quick": True, "git": None,
-         "machine": {**bench.machine_info(), "loadavg_end": [0.0, 0.0, 0.0], "wake": wakeprobe.probe(0.003)},
+         "machine": {**bench.machine_info(), "loadavg_end": [0.0, 0.0, 0.0], "wake": wakeprobe.probe(0.003),
+                     "wake_after": wakeprobe.probe(0.002)},
          "scenario": {"name": "paper", "seed": 1, "engine_duration_s": 0.05, "ros_duration_s": 0.05},
          "engine": {"no_record": engine, "record": engine}, "cores_us": cores,
          "variants": {v: bench.VARIANTS[v] for v in ("baseline", "lean_sync")},
@@ -66,8 +67,10 @@ def test_core_timings_and_result_files(tmp_path):
     assert "| `lean_sync` | 2000 | 0.05 % | 300 | 700 |" in text
     assert "900 (failed: plant exited with code 1)" in text and "| plant | 100 | 104 | 104 | 4.0 % |" in text
     assert r["machine"]["nproc"] >= 1 and r["machine"]["cpu_model"]
-    assert text.count("Wake-up probe (0.003 s of 1000 µs periods each") == 1, "once, above the realtime table"
-    assert text.index("Wake-up probe") < text.index("| `lean_sync` | 2000 |")
+    before = "Wake-up probe before the realtime runs (0.003 s of 1000 µs periods each"
+    after = "Wake-up probe after them (0.002 s of 1000 µs periods each"
+    assert text.count(before) == 1 and text.count(after) == 1, "once each, above the realtime table"
+    assert text.index(before) < text.index(after) < text.index("| `lean_sync` | 2000 |")
 
 
 def test_bag_hops_from_stamps_and_source_timestamps(tmp_path):

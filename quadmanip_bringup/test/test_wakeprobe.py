@@ -84,3 +84,4 @@ def test_the_probe_runs_every_case_with_its_steal_and_reads_as_one_line():
     assert line.startswith("Wake-up probe (0.005 s of 1000 µs periods each")
     assert "sleep: p50" in line and "lead (from 300 µs before)" in line and "spin: p50" in line
     assert "steal 3.00 %" in line
+    assert wp.describe(p, "after the runs").startswith("Wake-up probe after the runs (0.005 s of")
