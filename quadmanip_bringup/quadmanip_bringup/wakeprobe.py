@@ -79,8 +79,8 @@ def lateness(n: int, period_ns: int, lead_ns: int | None,
         out: list[int] = []
         due = clock() + period_ns
         for _ in range(n):
-            if lead_ns != 0:
-                left = due - (lead_ns or 0) - clock()
+            if lead_ns != 0:            # block (to the deadline, or to lead_ns before it)
+                left = (due if lead_ns is None else due - lead_ns) - clock()
                 if left > 0:
                     select.select([r], [], [], left / 1e9)
             while clock() < due:        # the poll; also a select that returned a hair early
