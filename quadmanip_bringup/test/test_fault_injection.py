@@ -99,22 +99,29 @@ def test_kill_dob_plant_applies_its_command_failsafe(tmp_path):
         run_ros(scenario, out, deploy="processes", kill={"dob": T_KILL})
     run = bd.load_run(out, (bd.GROUND_TRUTH, bd.ACTUATOR_CMD))
     gt, cmd = run[bd.GROUND_TRUTH], run[bd.ACTUATOR_CMD]
+    assert np.array_equal(gt.tick, np.arange(gt.tick.size)), "ground truth is not one sample per tick"
     last_cmd_tick = int(cmd.tick[-1])
     assert T_KILL * 1000 - 1 <= last_cmd_tick < (T_KILL + 1.0) * 1000
     u = gt["u_applied"]
-    # GroundTruth of tick k carries the input applied over the step k-1 -> k (the command of tick k-1):
-    # the last real command shows at tick last_cmd_tick + 1, the failsafe's first input one tick later
-    after = gt.tick > last_cmd_tick + 1
-    assert after.sum() > 100, "the plant did not go on under its failsafe"
-    k_after = np.nonzero(after)[0]
+    # GroundTruth of tick k carries the input applied over the step k-1 -> k (the command of tick k-1).
+    # The end, read from the plant's side: one constant hover input to the last tick, before it the
+    # last command the plant got, applied once and then held for `command_hold` (20 ticks).
+    changes = np.nonzero(np.any(u[1:] != u[:-1], axis=1))[0]
+    s = int(changes[-1]) + 1                    # the first hover tick
     hold_n = int(round(0.02 * 1000))
-    # hold: the last command (as applied) for 20 ticks; then one constant hover input
-    assert np.all(u[k_after[:hold_n]] == u[k_after[0] - 1])
-    assert not np.all(u[k_after[hold_n]] == u[k_after[0] - 1])
-    hover = u[k_after[hold_n:]]
-    assert np.all(hover == hover[0])
+    assert gt.tick.size - s > 100, "the plant did not go on under its failsafe"
+    first = s - hold_n - 1                      # where the plant's last command was first applied
+    assert np.all(u[first:s] == u[first]), "the last command was not held for command_hold"
+    assert not np.all(u[first - 1] == u[first]), "the last command was held longer than command_hold"
+    # that command is the bag's last one, or one tick later: SIGKILL may take the killed process's last
+    # turn out of its record tap after that turn's command went to the plant over the loop link
+    # (docs/integration.md, "Fault injection"); in lockstep no second command can be in flight
+    applied_last = int(gt.tick[first]) - 1
+    assert applied_last - last_cmd_tick in (0, 1), (applied_last, last_cmd_tick)
+    hover = u[s]
     p = scenario.params
     # computed once, from the configuration at the start of the first hover tick
-    u_expected = nominal_hover_input(InputMap(p.robot), Dynamics(p.robot), gt["q"][k_after[hold_n] - 1])
-    print(f"\ndob killed: last command tick {last_cmd_tick}; hover input {np.round(hover[0], 3)}")
-    assert np.allclose(hover[0], u_expected, rtol=1e-9, atol=1e-12)
+    u_expected = nominal_hover_input(InputMap(p.robot), Dynamics(p.robot), gt["q"][s - 1])
+    print(f"\ndob killed: last command tick {last_cmd_tick} in the bag, {applied_last} applied; "
+          f"hover input {np.round(hover, 3)}")
+    assert np.allclose(hover, u_expected, rtol=1e-9, atol=1e-12)
