@@ -862,6 +862,17 @@ def _f(x, fmt="{:.2f}") -> str:
     return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else fmt.format(x)
 
 
+def _clip(text, n: int) -> str:
+    """An error or fault for a table cell: its first line, cut at a word before ``n`` characters
+    (with "..." when cut), pipes escaped so that the Markdown row stays one row."""
+    lines = str(text or "").strip().splitlines()
+    line = lines[0].strip() if lines else ""
+    if len(line) > n:
+        cut = line.rfind(" ", 0, n - 3)
+        line = line[:cut if cut > 0 else n - 3].rstrip(" ,;:") + "..."
+    return line.replace("|", "\\|")
+
+
 def _proc_cells(run: dict) -> str:
     ps = run.get("processes") or {}
     return ", ".join(f"{n} {p['cpu_cores']:.2f}" for n, p in sorted(ps.items())) or "n/a"
@@ -896,12 +907,12 @@ def _realtime_md(r: dict[str, Any], key: str, label: str) -> list[str]:
         for v, run in rts.items():
             rt = run.get("realtime") or {}
             if not run.get("available") and not rt:
-                lines.append(f"| `{v}` | failed: {run.get('error', '')[:100]} | | | | | | | | | | |")
+                lines.append(f"| `{v}` | failed: {_clip(run.get('error'), 100)} | | | | | | | | | | |")
                 continue
             if not run.get("available"):   # the counters up to the fault
-                rt = {**rt, "ticks": f"{rt.get('ticks')} (failed: {run.get('error', '')[:60]})"}
+                rt = {**rt, "ticks": f"{rt.get('ticks')} (failed: {_clip(run.get('error'), 60)})"}
             elif run.get("plant_fault"):   # flew to the end, the bag complete, but the failsafe tripped
-                rt = {**rt, "ticks": f"{rt.get('ticks')} (failed: {run['plant_fault'][:60]})"}
+                rt = {**rt, "ticks": f"{rt.get('ticks')} (failed: {_clip(run['plant_fault'], 60)})"}
             lat, per, pc = rt.get("latency_us", {}), rt.get("period_us", {}), rt.get("plant_compute_us", {})
             lines.append(f"| `{v}` | {rt.get('ticks')} | {100 * rt.get('missed_fraction', float('nan')):.2f} % | "
                          f"{_f(lat.get('p50'), '{:.0f}')} | {_f(lat.get('p99'), '{:.0f}')} | "
@@ -979,7 +990,7 @@ def markdown(r: dict[str, Any]) -> str:
                     if run is None:
                         cells.append("-")
                     elif x is None:
-                        cells.append(f"failed: {run.get('error', '')[:60]}")
+                        cells.append(f"failed: {_clip(run.get('error'), 60)}")
                     else:
                         ratio = f" ({x / base:.2f})" if base and v != BASELINE else ""
                         reps = [y for y in run.get("repeats") or () if y is not None]

@@ -45,6 +45,11 @@ def test_core_timings_and_result_files(tmp_path):
                                     "realtime": {"ticks": 2000, "missed_fraction": 0.0005,
                                                  "latency_us": {"p50": 300.0, "p99": 700.0, "max": 900.0},
                                                  "period_us": {"p99": 1100.0}, "plant_compute_us": {"p50": 200.0}}},
+                      "lean_local": {"available": True, "recorder_lost_total": 0,
+                                     "plant_fault": "command failsafe tripped 2 time(s): 6 ticks held, "
+                                                    "0 ticks at the hover input; active at the end: False",
+                                     "realtime": {"ticks": 2000, "missed_fraction": 0.01,
+                                                  "latency_us": {"p50": 300.0, "p99": 900.0, "max": 5e3}}},
                       "baseline": {"available": False, "error": "plant exited with code 1",
                                    "realtime": {"ticks": 900, "missed_fraction": 0.9,
                                                 "latency_us": {"p50": 5e4, "p99": 5e4, "max": 6e5}}}},
@@ -65,6 +70,8 @@ def test_core_timings_and_result_files(tmp_path):
     assert "failed: boom" in text and "| impedance |" in text and "/clock -3" in text
     assert "0.50x (2.00)" in text, "variant ratio to the baseline of the same run"
     assert "| `lean_sync` | 2000 | 0.05 % | 300 | 700 |" in text
+    # a fault too long for its cell is cut at a word, and says so
+    assert "| `lean_local` | 2000 (failed: command failsafe tripped 2 time(s): 6 ticks held, 0...) |" in text
     assert "900 (failed: plant exited with code 1)" in text and "| plant | 100 | 104 | 104 | 4.0 % |" in text
     assert r["machine"]["nproc"] >= 1 and r["machine"]["cpu_model"]
     before = "Wake-up probe before the realtime runs (0.003 s of 1000 µs periods each"
@@ -255,3 +262,12 @@ def test_idle_config_reads_what_the_machine_has_and_none_for_the_rest(tmp_path):
     assert idle_config(empty) == dict.fromkeys(("cpuidle_driver", "cpuidle_governor", "guest_halt_poll_ns",
                                                 "sched_rt_runtime_us", "sched_rt_period_us", "preempt"))
     assert set(bench.machine_info()["idle"]) == set(idle_config(empty))
+
+
+def test_clip_keeps_a_table_row_one_row():
+    assert bench._clip("plant exited with code 4:\nTraceback ...\n  line 3", 60) == "plant exited with code 4:"
+    assert bench._clip("a | b", 60) == "a \\| b"
+    assert bench._clip(None, 60) == ""
+    assert bench._clip("x" * 80, 20) == "x" * 17 + "..."
+    cut = bench._clip("the plant reported a fault: command failsafe tripped 2 time(s): 6 ticks", 60)
+    assert cut == "the plant reported a fault: command failsafe tripped 2..." and len(cut) <= 60
