@@ -109,7 +109,7 @@ def test_kill_dob_plant_applies_its_command_failsafe(tmp_path):
     changes = np.nonzero(np.any(u[1:] != u[:-1], axis=1))[0]
     s = int(changes[-1]) + 1                    # the first hover tick
     hold_n = int(round(0.02 * 1000))
-    assert gt.tick.size - s > 100, "the plant did not go on under its failsafe"
+    assert gt.tick.size - s > 100, "the plant did not go on under one constant hover input"
     first = s - hold_n - 1                      # where the plant's last command was first applied
     assert np.all(u[first:s] == u[first]), "the last command was not held for command_hold"
     assert not np.all(u[first - 1] == u[first]), "the last command was held longer than command_hold"
