@@ -108,6 +108,7 @@ def _run(args) -> int:
           f"engine {args.engine}, clock {args.clock}" + (f", deploy {args.deploy}" if args.engine == "ros" else "")
           + f" -> {out}", file=sys.stderr)
     t0 = time.monotonic()
+    plant_fault = None
     if args.engine == "inprocess":
         if args.kill:
             print("quadmanip run: --kill needs the ROS engine (node processes to kill)", file=sys.stderr)
@@ -130,7 +131,7 @@ def _run(args) -> int:
         info = {"engine": "inprocess", "wall_s": result.wall_s, "real_time_factor": result.real_time_factor,
                 "faults": result.faults, "counts": result.counts}
     else:
-        from .runner import RunError, parse_kill, run_ros
+        from .runner import PlantFault, RunError, parse_kill, run_ros
         def prog(wall, sim):
             text = (f"  sim {sim:7.2f} s / {scenario.duration:.1f} s   wall {wall:6.1f} s   "
                     f"real-time factor {sim / max(wall, 1e-9):5.2f}x (incl. start-up)")
@@ -142,11 +143,16 @@ def _run(args) -> int:
         try:
             res = run_ros(scenario, out, deploy=args.deploy, clock=args.clock, progress=prog,
                           kill=parse_kill(args.kill))
+        except PlantFault as exc:
+            # a failed flight that ran to the scenario's end (the plant's command failsafe tripped): the
+            # bag is complete, so it gets its run.json and report like any other; the exit code says failed
+            res, plant_fault = exc.result, str(exc)
         except RunError as exc:
             print(f"\nquadmanip run: FAILED: {exc}", file=sys.stderr)
             return 1
         print("", file=sys.stderr)
         info = {"engine": "ros", "deploy": args.deploy, "clock": args.clock, "wall_s": res["wall_s"],
+                "plant_fault": plant_fault,
                 "real_time_factor": scenario.duration / res["wall_s"], "recorder": res["recorder"],
                 "domain_id": res["domain_id"], "killed": res["killed"],
                 # the loop processes' scheduling (QUADMANIP_RT_PRIORITY) and, where auto fell back, why
@@ -174,10 +180,13 @@ def _run(args) -> int:
             from .report import write_report
         except ImportError:
             print("quadmanip run: report module not available", file=sys.stderr)
-            return 0
+            return 1 if plant_fault else 0
         metrics = write_report(out)
         print(f"quadmanip run: report: {out / 'report' / 'summary.md'}", file=sys.stderr)
         verdict = metrics.get("verdict") if isinstance(metrics, dict) else None
         if verdict:
             print(f"quadmanip run: {verdict}", file=sys.stderr)
+    if plant_fault:
+        print(f"quadmanip run: FAILED: {plant_fault}", file=sys.stderr)
+        return 1
     return 0

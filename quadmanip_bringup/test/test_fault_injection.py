@@ -125,3 +125,32 @@ def test_kill_dob_plant_applies_its_command_failsafe(tmp_path):
     print(f"\ndob killed: last command tick {last_cmd_tick} in the bag, {applied_last} applied; "
           f"hover input {np.round(hover, 3)}")
     assert np.allclose(hover, u_expected, rtol=1e-9, atol=1e-12)
+
+
+def test_quadmanip_run_after_a_plant_fault_keeps_run_json_and_report(tmp_path):
+    """``quadmanip run`` of a flight that ran to its end under the plant's command failsafe (the DOb
+    killed 0.5 s before the end: the vehicle hovers open loop, too short to diverge): the bag is
+    complete, so run.json and the report are written as for any run; the exit code (1) and the last
+    line say it failed, and run.json keeps why."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    out = tmp_path / "bag"
+    cmd = [sys.executable, "-m", "quadmanip_bringup.cli", "run", "--deploy", "processes", "--duration",
+           f"{T_KILL + 0.5:g}", "--kill", f"dob@{T_KILL:g}", "--out", str(out)]
+    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        _, err = p.communicate(timeout=300)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    lines = err.strip().splitlines()
+    assert p.returncode == 1, err[-3000:]
+    assert lines[-1].startswith("quadmanip run: FAILED: the plant reported a fault: command failsafe tripped"), err
+    info = json.loads((out / "run.json").read_text())
+    assert "command failsafe tripped" in info["plant_fault"] and info["killed"][0]["process"] == "dob"
+    assert (out / "report" / "summary.md").is_file(), err[-3000:]
+    assert "fault injected: killed 'dob'" in err

@@ -121,13 +121,22 @@ def test_a_run_with_the_loop_in_sched_fifo(tmp_path, monkeypatch):
 
 
 def _quadmanip_run_realtime(out, env: dict, duration: float) -> tuple[subprocess.CompletedProcess, dict]:
-    """``quadmanip run --clock realtime`` in a child with ``env``; it must succeed. (result, run.json)."""
+    """``quadmanip run --clock realtime`` in a child with ``env``: it must run to the end. (result, run.json)
+
+    A realtime flight on a machine that takes the vCPUs away can trip the plant's command failsafe for
+    a few ticks (CI of session 21: 3 ticks held in a 0.5 s run) and end as a failed flight, exit 1,
+    with run.json written all the same. That is the failsafe's job, not what these tests are about;
+    any other failure fails them."""
     import sys
     r = subprocess.run([sys.executable, "-m", "quadmanip_bringup.cli", "run", "--clock", "realtime",
                         "--duration", f"{duration:g}", "--no-report", "--out", str(out)],
                        capture_output=True, text=True, timeout=300, env=env, start_new_session=True)
-    assert r.returncode == 0, r.stderr[-3000:]
-    return r, json.loads((out / "run.json").read_text())
+    last = r.stderr.strip().splitlines()[-1] if r.stderr.strip() else ""
+    tripped = last.startswith("quadmanip run: FAILED: the plant reported a fault: command failsafe tripped")
+    assert r.returncode == 0 or (r.returncode == 1 and tripped), r.stderr[-3000:]
+    info = json.loads((out / "run.json").read_text())
+    assert (info["plant_fault"] is not None) == tripped, info["plant_fault"]
+    return r, info
 
 
 @pytest.mark.ros
