@@ -47,6 +47,23 @@ def test_refused_says_why(monkeypatch):
     assert rt_refusal(50) == "[Errno 1] Operation not permitted"
 
 
+def _run_to_the_end(out, clock: str, duration: float = 0.3) -> dict:
+    """``run_ros`` of the paper scenario on ``aircraft`` without recording; its result.
+
+    In realtime a stall of the machine can delay a command past the plant's 50 ms watchdog (session
+    16's CI: 1 tick held, in the normal class; session 21's: 3 ticks, in a `quadmanip run`); the run
+    is then a failed flight that ran to its end (``PlantFault``), which is not what these tests are
+    about. What they are about is in its result all the same; any other failure fails them."""
+    try:
+        return run_ros(load("paper", [f"duration={duration:g}"]), out, deploy="aircraft", clock=clock,
+                       record=False)
+    except PlantFault as fault:
+        if clock != "realtime":         # a lockstep run waits for every command: no excuse there
+            raise
+        assert "command failsafe tripped" in str(fault), fault
+        return fault.result
+
+
 @pytest.mark.ros
 def test_auto_where_refused_runs_in_the_normal_class_and_says_so(tmp_path, monkeypatch, capfd):
     real_run = subprocess.run
@@ -57,14 +74,7 @@ def test_auto_where_refused_runs_in_the_normal_class_and_says_so(tmp_path, monke
         return real_run(cmd, *a, **kw)
     monkeypatch.setattr(runner.subprocess, "run", run)
     monkeypatch.delenv("QUADMANIP_RT_PRIORITY", raising=False)
-    try:
-        res = run_ros(load("paper", ["duration=0.3"]), tmp_path / "bag", deploy="aircraft", clock="realtime",
-                      record=False)
-    except PlantFault as fault:
-        # In the normal class a stall of the machine can delay a command past the plant's 50 ms
-        # watchdog (once in session 16's CI: 1 tick held); the run is then a failed flight, which is
-        # not what this test is about. What it is about is in the result all the same.
-        res = fault.result
+    res = _run_to_the_end(tmp_path / "bag", clock="realtime")
     assert res["rt_priority"] is None and "not permitted here" in res["rt_note"]
     assert "note: the node processes run in the normal scheduling class" in capfd.readouterr().err
     assert all("SCHED_FIFO" not in s["policy"] for s in res["scheduling"].values()), res["scheduling"]
@@ -109,13 +119,12 @@ def test_a_run_with_the_loop_in_sched_fifo(tmp_path, monkeypatch):
     # the default (auto): SCHED_FIFO in realtime, the normal class in lockstep; off: never
     monkeypatch.delenv("QUADMANIP_RT_PRIORITY")
     for clock, want in (("realtime", 50), ("lockstep", None)):
-        res = run_ros(load("paper", ["duration=0.3"]), tmp_path / f"auto-{clock}", deploy="aircraft",
-                      clock=clock, record=False)
+        res = _run_to_the_end(tmp_path / f"auto-{clock}", clock)
         assert res["rt_priority"] == want and res["rt_note"] is None
         assert res["scheduling"]["plant"]["policy"] == ({"SCHED_FIFO": res["scheduling"]["plant"]["threads"]}
                                                         if want else {"SCHED_OTHER": res["scheduling"]["plant"]["threads"]})
     monkeypatch.setenv("QUADMANIP_RT_PRIORITY", "off")
-    res = run_ros(load("paper", ["duration=0.3"]), tmp_path / "off", deploy="aircraft", clock="realtime", record=False)
+    res = _run_to_the_end(tmp_path / "off", "realtime")
     assert res["rt_priority"] is None
     assert all("SCHED_FIFO" not in s["policy"] for s in res["scheduling"].values()), res["scheduling"]
 
