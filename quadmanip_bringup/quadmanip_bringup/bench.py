@@ -458,6 +458,9 @@ VARIANTS = {
     "lean_local_fifo": _variant("lean", _S, True, QUADMANIP_RT_PRIORITY="50"),
     "lean_local_nofifo": _variant("lean", _S, True, QUADMANIP_RT_PRIORITY="off"),
     "lean_local_split_fifo": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="split", QUADMANIP_RT_PRIORITY="50"),
+    # the plant and the controllers on one CPU, the recorder on the other (runner.cpu_plan; realtime:
+    # one vCPU wake-up a tick instead of three, docs/performance.md "Session 22")
+    "lean_local_together": _variant("lean", _S, True, QUADMANIP_CPU_AFFINITY="together"),
     # the input guards' numpy checks instead of their compiled kernel (quadmanip_model.compiled.guard_code)
     "lean_local_guardpy": _variant("lean", _S, True, QUADMANIP_GUARD_KERNEL="0"),
     # every publish handed to DDS, with or without a matched reader (quadmanip_ros.ddsgate off)

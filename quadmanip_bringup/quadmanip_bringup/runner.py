@@ -143,18 +143,32 @@ def cpu_plan(mode: str | None = None) -> dict[str, set] | None:
     """CPU affinity of the run's processes (``QUADMANIP_CPU_AFFINITY``): ``none`` (default) leaves it
     to the scheduler; ``split`` puts the plant and the recorder on the first CPU this process may use
     and every controller process on the others, so that a message that wakes the other side of the
-    loop does not preempt the sender on its own CPU (docs/performance.md, "Wake-ups"). Needs 2 CPUs."""
+    loop does not preempt the sender on its own CPU (docs/performance.md, "Wake-ups"); ``together``
+    puts the plant and every controller process on the first CPU and the recorder on the others: the
+    loop is a chain (each side waits for the other), so one CPU can carry it, and a message then
+    wakes its reader without waking another vCPU (docs/performance.md, "Session 22"). Needs 2 CPUs."""
     mode = (os.environ.get("QUADMANIP_CPU_AFFINITY", "none") if mode is None else mode) or "none"
     if mode == "none":
         return None
-    modes = ("split", "split-recorder-free", "split-recorder-controllers")
+    modes = ("split", "split-recorder-free", "split-recorder-controllers", "together")
     if mode not in modes:
         raise RunError(f"QUADMANIP_CPU_AFFINITY={mode!r}: must be 'none' or one of {', '.join(modes)}")
     cpus = sorted(os.sched_getaffinity(0))
     if len(cpus) < 2:
         return None
+    if mode == "together":
+        return {"plant": {cpus[0]}, "recorder": set(cpus[1:]), "controllers": {cpus[0]}}
     rec = {"split": {cpus[0]}, "split-recorder-free": None, "split-recorder-controllers": set(cpus[1:])}[mode]
     return {"plant": {cpus[0]}, "recorder": rec, "controllers": set(cpus[1:])}
+
+
+def loop_fifo(fifo: int, role: str, plan: dict[str, set]) -> int:
+    """The SCHED_FIFO priority of a node process of ``role`` when the loop runs at ``fifo``: one above
+    it for the controllers where they share the plant's CPU (``cpu_plan`` ``together``), so that a
+    measurement wakes them at once instead of after the rest of the plant's tick (truth, tap); else
+    ``fifo``."""
+    shared = role == "controllers" and bool(plan.get("plant")) and plan.get("plant") == plan.get("controllers")
+    return fifo + 1 if shared else fifo
 
 
 ENV_SPIN_US = "QUADMANIP_SPIN_US"
@@ -362,7 +376,10 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
         gcstats.policy_from_env()       # a bad QUADMANIP_GC fails here, not in every node process
     except gcstats.GcPolicyError as exc:
         raise RunError(str(exc)) from None
-    spins = spin_plan(clock, len(DEPLOYMENTS[deploy]))     # so does a bad QUADMANIP_SPIN_US
+    plan = cpu_plan() or {}                                 # so does a bad QUADMANIP_CPU_AFFINITY
+    node_cpus = set().union(*(plan[r] for r in SPIN_ROLES)) if plan else None
+    # so does a bad QUADMANIP_SPIN_US; auto does not poll where the node processes share a CPU
+    spins = spin_plan(clock, len(DEPLOYMENTS[deploy]), cpus=len(node_cpus) if node_cpus else None)
     try:
         from quadmanip_ros.link import spin_when_from_env
         spin_when = spin_when_from_env()                    # and a bad QUADMANIP_SPIN_WHEN
@@ -398,7 +415,6 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
                 "-p", f"wait_for_subscribers:={MEASUREMENT_SUBSCRIBERS if record and not tap else MEASUREMENT_SUBSCRIBERS - 1}"]
     procs: list[Proc] = []
     rec_proc: Proc | None = None       # the process that records: the recorder's own, or its host's
-    plan = cpu_plan() or {}
     fifo, required = rt_priority(clock)
     rt_note = None
     if fifo is not None:
@@ -502,9 +518,9 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
             if base in link_env:
                 p_env = {**p_env, **link_env[base]}
                 fds = (*fds, *link_fds[base])
-            if fifo is not None:     # taken by the process as its loop starts (quadmanip_ros.rtsched)
-                p_env = {**p_env, ENV_LOOP_FIFO: str(fifo)}
             role = "plant" if "plant" in group else "controllers"
+            if fifo is not None:     # taken by the process as its loop starts (quadmanip_ros.rtsched)
+                p_env = {**p_env, ENV_LOOP_FIFO: str(loop_fifo(fifo, role, plan))}
             p_env = {**p_env, ENV_SPIN_US: spins[role]}
             p = _start(name, cmd, p_env, logdir, cpus=plan.get(role), pass_fds=fds)
             if tap:

@@ -5,7 +5,8 @@ import os
 
 import pytest
 
-from quadmanip_bringup.runner import DEPLOYMENTS, LOCKSTEP_SPIN_US, RunError, _ros_arg, recorder_host, spin_plan
+from quadmanip_bringup.runner import (DEPLOYMENTS, LOCKSTEP_SPIN_US, RunError, _ros_arg, cpu_plan, loop_fifo,
+                                     recorder_host, spin_plan)
 
 
 def test_the_recorder_has_its_own_process_by_default(monkeypatch):
@@ -103,3 +104,51 @@ def test_a_bad_spin_when_is_refused_before_anything_starts(tmp_path, monkeypatch
     with pytest.raises(RunError, match="QUADMANIP_SPIN_WHEN='later': must be one of now, due"):
         run_ros(load("paper", ["duration=1"]), tmp_path / "bag")
     assert not (tmp_path / "bag").exists()
+
+
+def test_no_affinity_by_default(monkeypatch):
+    monkeypatch.delenv("QUADMANIP_CPU_AFFINITY", raising=False)
+    assert cpu_plan() is None and cpu_plan("none") is None
+
+
+@pytest.mark.parametrize("mode, plant, controllers, recorder", [
+    ("split", {3}, {5, 7}, {3}), ("split-recorder-free", {3}, {5, 7}, None),
+    ("split-recorder-controllers", {3}, {5, 7}, {5, 7}), ("together", {3}, {3}, {5, 7})])
+def test_each_affinity_mode_places_the_roles_on_the_cpus_this_process_may_use(mode, plant, controllers, recorder,
+                                                                           monkeypatch):
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {7, 3, 5})
+    assert cpu_plan(mode) == {"plant": plant, "controllers": controllers, "recorder": recorder}
+
+
+def test_affinity_needs_two_cpus(monkeypatch):
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {1})
+    assert cpu_plan("together") is None
+
+
+def test_an_unknown_affinity_is_refused_with_the_choices():
+    with pytest.raises(RunError, match="must be 'none' or one of split, split-recorder-free, "
+                                       "split-recorder-controllers, together"):
+        cpu_plan("shared")
+
+
+def test_a_bad_affinity_is_refused_before_anything_starts(tmp_path, monkeypatch):
+    from quadmanip_bringup.runner import run_ros
+    from quadmanip_bringup.scenario import load
+    monkeypatch.setenv("QUADMANIP_CPU_AFFINITY", "shared")
+    with pytest.raises(RunError, match="QUADMANIP_CPU_AFFINITY='shared'"):
+        run_ros(load("paper", ["duration=1"]), tmp_path / "bag")
+    assert not (tmp_path / "bag").exists()
+
+
+def test_controllers_sharing_the_plants_cpu_run_one_priority_above_it():
+    together = {"plant": {0}, "controllers": {0}, "recorder": {1}}
+    split = {"plant": {0}, "controllers": {1}, "recorder": {0}}
+    assert (loop_fifo(50, "plant", together), loop_fifo(50, "controllers", together)) == (50, 51)
+    assert (loop_fifo(50, "plant", split), loop_fifo(50, "controllers", split)) == (50, 50)
+    assert loop_fifo(50, "controllers", {}) == 50
+
+
+def test_auto_does_not_poll_where_the_node_processes_share_a_cpu():
+    """``together`` in lockstep: two polling processes on one CPU would take it from each other."""
+    off = {"plant": "0", "controllers": "0"}
+    assert spin_plan("lockstep", 2, cpus=1, value="auto") == off
