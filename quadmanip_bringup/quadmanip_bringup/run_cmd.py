@@ -157,11 +157,21 @@ def _run(args) -> int:
                 "domain_id": res["domain_id"], "killed": res["killed"],
                 # the loop processes' scheduling (QUADMANIP_RT_PRIORITY) and, where auto fell back, why
                 "rt_priority": res.get("rt_priority"), "rt_note": res.get("rt_note"),
+                # per role where they differ (QUADMANIP_CPU_AFFINITY=together), and the CPUs per role
+                "rt_priorities": res.get("rt_priorities"), "cpu_affinity": res.get("cpu_affinity"),
                 # the loop processes' poll budget [µs] per role (QUADMANIP_SPIN_US) and when they
                 # polled (QUADMANIP_SPIN_WHEN: now, after a turn; due, around the next input)
                 "spin_us": res.get("spin_us"), "spin_when": res.get("spin_when")}
-        if res.get("rt_priority"):
+        prios = res.get("rt_priorities") or {}
+        if res.get("rt_priority") and len(set(prios.values())) > 1:
+            print("quadmanip run: the loops ran in SCHED_FIFO: "
+                  + ", ".join(f"{r} {p}" for r, p in prios.items()), file=sys.stderr)
+        elif res.get("rt_priority"):
             print(f"quadmanip run: the plant and controller loops ran in SCHED_FIFO {res['rt_priority']}",
+                  file=sys.stderr)
+        if res.get("cpu_affinity"):
+            print("quadmanip run: CPUs per role (QUADMANIP_CPU_AFFINITY): "
+                  + ", ".join(f"{r} {','.join(map(str, c))}" for r, c in res["cpu_affinity"].items()),
                   file=sys.stderr)
         polls = {r: us for r, us in (res.get("spin_us") or {}).items() if float(us) > 0}
         if polls:

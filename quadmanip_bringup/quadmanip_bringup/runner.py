@@ -594,6 +594,8 @@ def run_ros(scenario: Scenario, out: pathlib.Path, deploy: str = "aircraft", clo
                   "recorder_host": "+".join(DEPLOYMENTS[deploy][host]) if host is not None else None,
                   "killed": killed, "recorder_reserved": reserved if record else None,
                   "rt_priority": fifo, "rt_note": rt_note, "scheduling": scheduling, "spin_us": spins,
+                  "rt_priorities": {r: loop_fifo(fifo, r, plan) for r in SPIN_ROLES} if fifo is not None else None,
+                  "cpu_affinity": {r: sorted(plan[r]) for r in (*SPIN_ROLES, "recorder") if plan.get(r)} or None,
                   "spin_when": spin_when}
         faults = [ln for ln in plant_proc.log.read_text(errors="replace").splitlines() if ln.startswith("PLANT_FAULT ")]
         if faults:

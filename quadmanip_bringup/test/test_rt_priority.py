@@ -181,3 +181,54 @@ def test_quadmanip_run_polls_when_due_in_every_loop_process_and_says_so(tmp_path
     for s in spins.values():
         assert s["us"] == 200.0 and s["when"] == "due"
         assert s["period_us"] is not None and 500 < s["period_us"] < 2000, s   # the 1 kHz ticks found
+
+
+@pytest.mark.ros
+def test_quadmanip_run_with_the_loop_on_one_cpu_says_where_and_how_it_ran(tmp_path):
+    """QUADMANIP_CPU_AFFINITY=together: the plant and the controllers on the first CPU, the recorder on
+    the others; in SCHED_FIFO the controllers one priority above the plant. Read back from the
+    processes themselves (every thread's scheduling and affinity at the scenario's end), said by the
+    run and kept in run.json."""
+    import os
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        pytest.skip("needs 2 CPUs")
+    allowed = _fifo_allowed()
+    env = {**{k: v for k, v in os.environ.items() if k != "QUADMANIP_RT_PRIORITY"},
+           "QUADMANIP_CPU_AFFINITY": "together"}
+    r, info = _quadmanip_run_realtime(tmp_path / "bag", env, 0.5)
+    want = {"plant": cpus[:1], "controllers": cpus[:1], "recorder": cpus[1:]}
+    assert info["cpu_affinity"] == want, info["cpu_affinity"]
+    assert ("quadmanip run: CPUs per role (QUADMANIP_CPU_AFFINITY): plant "
+            f"{cpus[0]}, controllers {cpus[0]}, recorder {','.join(map(str, cpus[1:]))}") in r.stderr
+    if allowed:
+        assert info["rt_priorities"] == {"plant": 50, "controllers": 51}, info
+        assert "the loops ran in SCHED_FIFO: plant 50, controllers 51" in r.stderr
+    else:
+        assert info["rt_priorities"] is None
+    for name, role in (("plant", "plant"), ("impedance+dob+ftrls+reference", "controllers")):
+        line = [ln for ln in (tmp_path / "bag" / "logs" / f"{name}.log").read_text().splitlines()
+                if ln.startswith("SCHED ")]
+        if allowed:     # switched as its loop started, at its role's priority
+            got = json.loads(line[0][len("SCHED "):])
+            assert got["priority"] == info["rt_priorities"][role] and not got["failed"], got
+
+
+@pytest.mark.ros
+def test_the_processes_of_a_run_on_one_cpu_are_placed_there(tmp_path, monkeypatch):
+    import os
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        pytest.skip("needs 2 CPUs")
+    monkeypatch.setenv("QUADMANIP_CPU_AFFINITY", "together")
+    seen = {}
+    real = runner.scheduling_of
+
+    def spy(pid):                        # at the scenario's end, while every process is alive
+        seen[pid] = sorted(os.sched_getaffinity(pid))
+        return real(pid)
+    monkeypatch.setattr(runner, "scheduling_of", spy)
+    res = _run_to_the_end(tmp_path / "bag", "lockstep")             # no recorder: the two node processes
+    assert res["spin_us"] == {"plant": "0", "controllers": "0"}      # auto: no polling on a shared CPU
+    assert list(seen.values()) == [cpus[:1], cpus[:1]], seen
+    assert res["cpu_affinity"] == {"plant": cpus[:1], "controllers": cpus[:1], "recorder": cpus[1:]}
