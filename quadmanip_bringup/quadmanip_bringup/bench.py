@@ -35,7 +35,7 @@ import tempfile
 import time
 from typing import Any, Callable
 
-from . import wakeprobe
+from . import stealtime, wakeprobe
 from .isolation import restore_environ
 from .scenario import ScenarioError, load
 
@@ -624,9 +624,12 @@ def ros_run(scenario, deploy: str, workdir: pathlib.Path, record: bool = True, v
         rt = [v for _, v in _log_lines(out / "logs", "REALTIME_STATS")] if (out / "logs").is_dir() else []
         if rt:   # a realtime run that faulted: its counters up to the fault
             failed["realtime"] = rt[-1]
+            bins = failed["realtime"].pop("bins", None)
         t_start, t_end = _plant_loop_window(out / "logs") if (out / "logs").is_dir() else (None, None)
         failed["processes"] = sampler.summary(t_start, t_end, rss_warmup_s)
         failed["machine_window"] = sampler.machine(t_start, t_end)
+        if rt and bins:
+            failed["steal_timeline"] = stealtime.timeline(bins, sampler.machine_samples, t_start, t_end)
         if record and (out / "metadata.yaml").is_file() and (out / "logs").is_dir():
             # the runner finalised the bag up to the failure (e.g. the plant's state diverged):
             # what was published up to then against what the bag holds
@@ -666,6 +669,9 @@ def ros_run(scenario, deploy: str, workdir: pathlib.Path, record: bool = True, v
     rt = [v for _, v in _log_lines(logs, "REALTIME_STATS")]
     if rt:
         d["realtime"] = rt[-1]
+        bins = d["realtime"].pop("bins", None)     # the plant's ticks and misses per 100 ms of wall time
+        if bins:
+            d["steal_timeline"] = stealtime.timeline(bins, sampler.machine_samples, t_start, t_end)
     # each node process's GC policy and the collections of its loop (quadmanip_ros.gcstats)
     loops = dict(_log_lines(logs, "GC"))
     d["gc"] = {name: {**policy, "loop": loops.get(name)} for name, policy in _log_lines(logs, "GC_POLICY")}
@@ -937,6 +943,12 @@ def _realtime_md(r: dict[str, Any], key: str, label: str) -> list[str]:
                for v, run in rts.items()):
             lines.append("  " + DEFERRED_HOPS_NOTE)
         lines.append("")
+        timelines = [(v, run["steal_timeline"]) for v, run in rts.items() if run.get("steal_timeline")]
+        if timelines:
+            lines += ["Missed ticks against the steal inside each run, per sampler window (`steal_timeline`; "
+                      f"plot: `{REALTIME_PLOT}` beside this file; docs/performance.md, \"Session 22\"):", ""]
+            lines += [f"- `{v}`: {stealtime.describe(tl)}" for v, tl in timelines]
+            lines.append("")
     return lines
 
 
@@ -1083,11 +1095,21 @@ def markdown(r: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+#: the realtime runs' missed ticks against the steal, written beside latest.md when there are any
+REALTIME_PLOT = "latest-realtime.png"
+
+
 def write_results(r: dict[str, Any], directory: pathlib.Path = RESULTS_DIR) -> tuple[pathlib.Path, pathlib.Path]:
     directory.mkdir(parents=True, exist_ok=True)
     j, md = directory / "latest.json", directory / "latest.md"
     j.write_text(json.dumps(r, indent=2, allow_nan=True) + "\n")
     md.write_text(markdown(r))
+    runs = {f"{v}, recorder {label}": run.get("steal_timeline")
+            for key, label in (("realtime", "on"), ("realtime_no_record", "off"))
+            for v, run in (r.get(key) or {}).items()}
+    png = directory / REALTIME_PLOT
+    if not stealtime.plot(runs, png) and png.exists():
+        png.unlink()                # an older bench's plot would not be this one's
     return j, md
 
 

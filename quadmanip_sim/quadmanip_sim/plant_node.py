@@ -62,14 +62,24 @@ class RealtimeStats:
     """Realtime-loop counters of the plant (no allocation per tick): the wall time each measurement
     was published and the arrival of the command answering it give the sensor-to-actuator latency
     (histogram, 1 µs bins up to 50 ms, exact max); `missed` counts the ticks stepped before their own
-    command had arrived; the timer period and the plant's own compute per tick are histograms too."""
+    command had arrived; the timer period and the plant's own compute per tick are histograms too.
+    `step(now, missed)` also counts the ticks and the misses per `WINDOW_NS` of the loop's time, so
+    that the bench can set them beside the machine's steal in the same windows (summary's `bins`:
+    `origin_unix_s`, the wall clock at the loop's start, and `bin_s`; quadmanip_bringup.stealtime)."""
 
     BINS = 50_000
     RING = 4096
+    WINDOW_NS = 100_000_000         # 100 ms
 
-    def __init__(self, n_ticks: int, clock=time.perf_counter_ns):
+    def __init__(self, n_ticks: int, clock=time.perf_counter_ns, wall=time.time_ns, dt_ns: int = 1_000_000):
         self._clock = clock            # int ns, monotonic (injectable for tests)
+        self._wall = wall              # int ns, the wall clock of the origin (the bench's machine samples)
         self.n_ticks = n_ticks
+        # twice the nominal loop of n_ticks periods of dt_ns (a loop that lags wall time); a later tick
+        # goes to the last window
+        n_win = 2 * (n_ticks * dt_ns) // self.WINDOW_NS + 64
+        self.win_checked = [0] * n_win
+        self.win_missed = [0] * n_win
         self.missed = 0
         self.checked = 0
         self.commands = 0
@@ -82,9 +92,20 @@ class RealtimeStats:
         self.unmatched = 0
         self._last_ns = 0
         self._first_ns = clock()
+        self._origin_wall_ns = wall()
 
     def restart(self) -> None:
         self._first_ns = self._clock()
+        self._origin_wall_ns = self._wall()
+
+    def step(self, now: int, missed: bool) -> None:
+        """One step of the loop at ``now`` (the clock's ns): counted, and missed if ``missed``."""
+        self.checked += 1
+        w = min((now - self._first_ns) // self.WINDOW_NS, len(self.win_checked) - 1)
+        self.win_checked[w] += 1
+        if missed:
+            self.missed += 1
+            self.win_missed[w] += 1
 
     def published(self, k: int) -> None:
         i = k & (self.RING - 1)
@@ -133,7 +154,15 @@ class RealtimeStats:
                 "commands_matched": self.commands, "commands_unmatched": self.unmatched,
                 "loop_wall_s": wall, "latency_us": self._quantiles(self.h_latency, self.max_latency_ns),
                 "period_us": self._quantiles(self.h_period, self.max_period_ns),
-                "plant_compute_us": self._quantiles(self.h_compute, self.max_compute_ns)}
+                "plant_compute_us": self._quantiles(self.h_compute, self.max_compute_ns),
+                "bins": self.bins()}
+
+    def bins(self) -> dict:
+        """The ticks and misses per window of ``WINDOW_NS`` since the loop's start, up to the last
+        window with a tick."""
+        n = max((i + 1 for i, c in enumerate(self.win_checked) if c), default=0)
+        return {"origin_unix_s": self._origin_wall_ns / 1e9, "bin_s": self.WINDOW_NS / 1e9,
+                "checked": self.win_checked[:n], "missed": self.win_missed[:n]}
 
 
 class PlantNode(Node):
@@ -180,7 +209,7 @@ class PlantNode(Node):
         self._waiting_since = None
         self._u = np.zeros(6)
         self._latest_cmd_tick = -1
-        self._rt = RealtimeStats(self.n_ticks) if self.clock_mode == "realtime" else None
+        self._rt = RealtimeStats(self.n_ticks, dt_ns=self.dt_ns) if self.clock_mode == "realtime" else None
         self._start_wall = time.monotonic()
         self._wait_subs = int(v("wait_for_subscribers"))
         self._start_timeout = float(v("start_timeout"))
@@ -355,11 +384,10 @@ class PlantNode(Node):
         rt = self._rt
         t0 = time.perf_counter_ns()
         k = self.plant.tick
-        rt.checked += 1
-        if self._latest_cmd_tick < k:       # the command answering measurement k is not here yet
-            rt.missed += 1
-            if self._latest_cmd_tick < k - 1:
-                self.counters["missing_commands"] += 1
+        late = self._latest_cmd_tick < k    # the command answering measurement k is not here yet
+        rt.step(t0, late)
+        if late and self._latest_cmd_tick < k - 1:
+            self.counters["missing_commands"] += 1
         rt.period(t0)
         try:
             self._advance(self._u)
