@@ -130,7 +130,7 @@ def plot(runs: dict[str, dict[str, Any]], path) -> bool:
         ax.plot([x + tl["window_s"] / 2 for x in t], steal, color="tab:blue", lw=1.2, label="steal [% CPU]")
         ax.axhline(0.1, color="k", lw=0.6, ls="--", label="0.1 % target")
         r = tl.get("pearson_r")
-        ax.set_title(f"{label}: missed {100.0 * tl['missed'] / max(tl['ticks'], 1):.2f} %, "
+        ax.set_title(f"{label}: {100.0 * tl['missed'] / max(tl['ticks'], 1):.2f} % of the ticks in these windows missed, "
                      f"r = {'n/a' if r is None else f'{r:.2f}'}", fontsize=9, loc="left")
         ax.set_ylabel("%")
         ax.grid(alpha=0.3)
