@@ -622,14 +622,11 @@ def ros_run(scenario, deploy: str, workdir: pathlib.Path, record: bool = True, v
         failed = {**base, "available": False, "error": (msg[0] if msg else type(exc).__name__)[:300],
                   "error_tail": "\n".join(msg[-8:])[-2000:], "wall_s": time.monotonic() - t0}
         rt = [v for _, v in _log_lines(out / "logs", "REALTIME_STATS")] if (out / "logs").is_dir() else []
-        if rt:   # a realtime run that faulted: its counters up to the fault
-            failed["realtime"] = rt[-1]
-            bins = failed["realtime"].pop("bins", None)
         t_start, t_end = _plant_loop_window(out / "logs") if (out / "logs").is_dir() else (None, None)
+        if rt:   # a realtime run that faulted: its counters up to the fault
+            _add_realtime(failed, rt[-1], sampler, t_start, t_end)
         failed["processes"] = sampler.summary(t_start, t_end, rss_warmup_s)
         failed["machine_window"] = sampler.machine(t_start, t_end)
-        if rt and bins:
-            failed["steal_timeline"] = stealtime.timeline(bins, sampler.machine_samples, t_start, t_end)
         if record and (out / "metadata.yaml").is_file() and (out / "logs").is_dir():
             # the runner finalised the bag up to the failure (e.g. the plant's state diverged):
             # what was published up to then against what the bag holds
@@ -668,10 +665,7 @@ def ros_run(scenario, deploy: str, workdir: pathlib.Path, record: bool = True, v
                                    "takes_per_tick": v["takes"] / ticks} for n, v in stats.items()}
     rt = [v for _, v in _log_lines(logs, "REALTIME_STATS")]
     if rt:
-        d["realtime"] = rt[-1]
-        bins = d["realtime"].pop("bins", None)     # the plant's ticks and misses per 100 ms of wall time
-        if bins:
-            d["steal_timeline"] = stealtime.timeline(bins, sampler.machine_samples, t_start, t_end)
+        _add_realtime(d, rt[-1], sampler, t_start, t_end)
     # each node process's GC policy and the collections of its loop (quadmanip_ros.gcstats)
     loops = dict(_log_lines(logs, "GC"))
     d["gc"] = {name: {**policy, "loop": loops.get(name)} for name, policy in _log_lines(logs, "GC_POLICY")}
@@ -689,6 +683,16 @@ def ros_run(scenario, deploy: str, workdir: pathlib.Path, record: bool = True, v
         _loss_and_hops(d, out, scenario, clock, hops)
     shutil.rmtree(out, ignore_errors=True)
     return d
+
+
+def _add_realtime(d: dict[str, Any], stats: dict[str, Any], sampler: ProcSampler, t0, t1) -> None:
+    """The plant's ``REALTIME_STATS`` into the run record ``d`` (``realtime``), its per-window counters
+    (``bins``, not kept) set beside the machine's steal over the loop [t0, t1] (``steal_timeline``)."""
+    stats = dict(stats)
+    bins = stats.pop("bins", None)
+    d["realtime"] = stats
+    if bins:
+        d["steal_timeline"] = stealtime.timeline(bins, sampler.machine_samples, t0, t1)
 
 
 def _recorder_figures(summary: dict[str, Any]) -> dict[str, Any]:
